@@ -1,0 +1,5 @@
+"""``python -m precomp`` runs the CLI."""
+
+from precomp.cli import run
+
+run()

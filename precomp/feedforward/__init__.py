@@ -1,0 +1,1 @@
+"""The second paper: hybrid (linear + GP) feed-drive model and robust inversion-based feedforward."""

@@ -1,0 +1,1 @@
+"""Models learned from runs: the closed-loop LTI model (``lti``) and the per-axis ANNs (``ann``)."""

@@ -1,0 +1,1 @@
+"""Reference optimization: stage 1 (time law on the LTI model) and stage 2 (refinement through the ANNs)."""
