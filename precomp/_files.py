@@ -21,6 +21,7 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     final.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".part", dir=final.parent)
     try:
+        os.fchmod(fd, _default_mode())
         with os.fdopen(fd, mode) as fh:
             yield fh
             fh.flush()
@@ -37,5 +38,13 @@ def temporary_path_for(path: str | os.PathLike) -> Path:
     final = Path(path)
     final.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".part", dir=final.parent)
+    os.fchmod(fd, _default_mode())
     os.close(fd)
     return Path(tmp)
+
+
+def _default_mode() -> int:
+    """The mode a plain ``open()`` would give a new file (0666 less the umask); mkstemp uses 0600."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask

@@ -1,0 +1,417 @@
+"""Identification trajectories (the paper's §3.3): random jerk-limited motions and regular shapes.
+
+- :func:`random_trajectory`: waypoints across the workspace, each reached with its own velocity,
+  acceleration and jerk limits (time-optimal jerk-limited profiles from ``ruckig``), stopping at
+  some waypoints and passing others at speed, so runs mix slow precise moves, fast sweeps and
+  sharp changes of acceleration.
+- :func:`shapes`: circles, polygons (with corner fillets sized by the speed) and spirals of varied
+  size and place, each traversed at a constant path speed reached by a jerk-limited ramp from
+  rest, joined by point-to-point moves.
+
+None of the test geometries (the letters u, r, c, h, the airfoil) is made here. Every trajectory
+is checked against the machine's limits before it is returned, so the machine's setpoint limiter
+never acts on this data. Defaults: ``precomp/excite.toml``. SI units throughout.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from precomp.errors import PrecompError
+from precomp.trajectory import Limits, Trajectory, check_limits
+
+CONFIG_PATH = Path(__file__).with_name("excite.toml")
+#: angular step of sampled arcs, rad: keeps the polyline's chord error far below the 400 Hz grid's resolution
+ARC_STEP_RAD = math.radians(0.2)
+
+
+@functools.cache
+def _default_config() -> dict[str, Any]:
+    return tomllib.loads(CONFIG_PATH.read_text(encoding="utf-8"))
+
+
+def load_config(path: str | Path | None = None) -> dict[str, Any]:
+    """The excitation defaults (``precomp/excite.toml``), or another TOML file of the same layout."""
+    if path is None:
+        return _default_config()
+    try:
+        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise PrecompError(f"{path}: cannot read excitation config ({exc})") from None
+
+
+def default_limits() -> Limits:
+    """The default machine's limits (from its preset)."""
+    from precomp.machine.presets import DEFAULT_PRESET, load_preset, preset_limits
+
+    return preset_limits(load_preset(DEFAULT_PRESET))
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _logu(rng: np.random.Generator, lo_hi: list[float]) -> float:
+    """Log-uniform draw in [lo, hi]."""
+    lo, hi = lo_hi
+    return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
+
+
+def _box(limits: Limits, margin_m: float) -> tuple[np.ndarray, np.ndarray]:
+    lo = limits.position_m[:, 0] + margin_m
+    hi = limits.position_m[:, 1] - margin_m
+    if np.any(hi <= lo):
+        raise PrecompError(f"workspace smaller than twice the excitation margin ({margin_m} m)")
+    return lo, hi
+
+
+class _Builder:
+    """Appends motion pieces of continuous duration onto a uniform sample grid starting at t = 0."""
+
+    def __init__(self, start: np.ndarray, rate_hz: float) -> None:
+        self.rate = rate_hz
+        self.t = 0.0  # end time of the motion so far, s (not necessarily on the grid)
+        self.next_k = 0  # next grid sample to fill
+        self.p = np.array(start, dtype=float)
+        self.parts: list[np.ndarray] = []
+
+    def taus(self, duration_s: float) -> np.ndarray:
+        """Local times (s) of the grid samples that a piece of ``duration_s`` appended now covers."""
+        last = math.floor((self.t + duration_s) * self.rate + 1e-9)
+        ks = np.arange(self.next_k, last + 1)
+        return np.clip(ks / self.rate - self.t, 0.0, duration_s)
+
+    def append(self, duration_s: float, positions: np.ndarray, end: np.ndarray) -> None:
+        """Append a piece: its positions at :meth:`taus` (``duration_s``) and its end point."""
+        positions = np.asarray(positions, dtype=float).reshape(-1, self.p.size)
+        if positions.shape[0]:
+            self.parts.append(positions)
+            self.next_k += positions.shape[0]
+        self.t += duration_s
+        self.p = np.array(end, dtype=float)
+
+    def add(self, duration_s: float, position_at: Callable[[np.ndarray], np.ndarray], end: np.ndarray) -> None:
+        """A piece of ``duration_s`` whose positions at local times τ are ``position_at(τ)``; it ends at ``end``."""
+        tau = self.taus(duration_s)
+        self.append(duration_s, position_at(tau) if tau.size else np.empty((0, self.p.size)), end)
+
+    def hold(self, duration_s: float) -> None:
+        """Stay at rest for ``duration_s``."""
+        p = self.p.copy()
+        self.add(duration_s, lambda tau: np.broadcast_to(p, (tau.size, p.size)), p)
+
+    def trajectory(self, meta: dict[str, Any]) -> Trajectory:
+        """The samples so far plus one final sample at the (resting) end point."""
+        r = np.vstack([*self.parts, self.p[None, :]])
+        return Trajectory(r, rate_hz=self.rate, meta=meta)
+
+
+def _ruckig(
+    p0: np.ndarray,
+    v0: np.ndarray,
+    p1: np.ndarray,
+    v1: np.ndarray,
+    vmax: float,
+    amax: float,
+    jmax: float,
+    synchronized: bool = True,
+) -> Any:
+    """A time-optimal jerk-limited profile (``ruckig.Trajectory``) from (p0, v0, a=0) to (p1, v1, a=0)."""
+    import ruckig
+
+    n = len(p0)
+    inp = ruckig.InputParameter(n)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = list(p0), list(v0), [0.0] * n
+    inp.target_position, inp.target_velocity, inp.target_acceleration = list(p1), list(v1), [0.0] * n
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [vmax] * n, [amax] * n, [jmax] * n
+    if not synchronized:
+        inp.synchronization = ruckig.Synchronization.No
+    traj = ruckig.Trajectory(n)
+    result = ruckig.Ruckig(n).calculate(inp, traj)
+    if result not in (ruckig.Result.Working, ruckig.Result.Finished):
+        raise RuntimeError(f"ruckig failed ({result}) from {p0}, {v0} to {p1}, {v1}")
+    return traj
+
+
+def _sample(traj: Any) -> Callable[[np.ndarray], np.ndarray]:
+    """A vectorised position sampler of a ruckig trajectory."""
+
+    def at(tau: np.ndarray) -> np.ndarray:
+        return np.array([traj.at_time(float(t))[0] for t in tau]).reshape(len(tau), -1)
+
+    return at
+
+
+def _stop_distance(v: float, a: float, j: float) -> float:
+    """Distance to stop from speed ``v`` at zero acceleration with limits a, j (m)."""
+    v = abs(v)
+    if v * j < a * a:  # never reaches a: triangular acceleration pulse
+        return v * math.sqrt(v / j)
+    return v * v / (2 * a) + v * a / (2 * j)
+
+
+# --------------------------------------------------------------------------- random motions
+
+
+def random_trajectory(
+    rng: np.random.Generator,
+    duration_s: float,
+    limits: Limits | None = None,
+    config: dict[str, Any] | None = None,
+) -> Trajectory:
+    """Random jerk-limited motion across the workspace for about ``duration_s`` (s), starting and ending at rest.
+
+    Segment limits (velocity, acceleration, jerk) are drawn from ``config["random"]`` and capped
+    at 90 % of ``limits`` (default: the default machine's). Deterministic for the state of ``rng``.
+    """
+    cfg = config or load_config()
+    lim = limits or default_limits()
+    rc = cfg["random"]
+    lo, hi = _box(lim, cfg["workspace_margin_m"])
+    vcap, acap = 0.9 * float(lim.velocity_m_s.min()), 0.9 * float(lim.acceleration_m_s2.min())
+    b = _Builder(rng.uniform(lo, hi), float(cfg["rate_hz"]))
+    v = np.zeros(len(lo))
+    n_seg = 0
+    nxt = _segment_limits(rng, rc, vcap, acap)
+    while b.t < duration_s or np.any(v != 0):
+        # The next segment's limits are drawn now: a pass-through velocity must be one that the
+        # next segment can carry (|v| <= its vmax) and stop from before the workspace's edge.
+        (vmax, amax, jmax), nxt = nxt, _segment_limits(rng, rc, vcap, acap)
+        target = _next_waypoint(rng, b.p, lo, hi, rc)
+        # keep a slow segment over a long distance from running far past the requested duration
+        vmax = max(vmax, min(vcap, float(np.max(np.abs(target - b.p))) / max(duration_s - b.t, 1.0)))
+        last = b.t >= duration_s
+        stop = last or rng.random() >= rc["pass_through_fraction"]
+        v1 = np.zeros_like(v) if stop else _safe_velocity(rng, target, lo, hi, min(vmax, nxt[0]), nxt[1], nxt[2])
+        # ruckig's position_extrema was seen wrong for synchronised profiles: check the samples themselves.
+        for v_end, sync in ((v1, True), (np.zeros_like(v), True), (np.zeros_like(v), False)):
+            traj = _ruckig(b.p, v, target, v_end, vmax, amax, jmax, synchronized=sync)
+            tau = b.taus(traj.duration)
+            pos = _sample(traj)(tau)
+            if tau.size == 0 or (np.all(pos >= lo) and np.all(pos <= hi)):
+                break
+        v1 = v_end
+        b.append(traj.duration, pos, target)
+        v = v1
+        n_seg += 1
+        if not np.any(v) and rng.random() < rc["dwell_probability"]:
+            b.hold(float(rng.uniform(*rc["dwell_s"])))
+    out = b.trajectory({"excitation": "random", "segments": n_seg, "duration_s": b.t})
+    _verify(out, lim)
+    return out
+
+
+def _segment_limits(
+    rng: np.random.Generator, rc: dict[str, Any], vcap: float, acap: float
+) -> tuple[float, float, float]:
+    """Velocity (m/s), acceleration (m/s²) and jerk (m/s³) limits of one random segment."""
+    vmax = min(_logu(rng, rc["velocity_m_s"]), vcap)
+    high = rng.random() < rc["high_acceleration_fraction"]
+    amax = min(_logu(rng, rc["high_acceleration_m_s2" if high else "acceleration_m_s2"]), acap)
+    return vmax, amax, _logu(rng, rc["jerk_m_s3"])
+
+
+def _next_waypoint(
+    rng: np.random.Generator, p: np.ndarray, lo: np.ndarray, hi: np.ndarray, rc: dict[str, Any]
+) -> np.ndarray:
+    """A waypoint a random distance away in a random (sometimes axis-parallel) direction, inside [lo, hi]."""
+    for _ in range(20):
+        d = _logu(rng, rc["step_m"])
+        if rng.random() < rc["axis_aligned_fraction"]:
+            direction = np.zeros(len(p))
+            direction[rng.integers(len(p))] = rng.choice([-1.0, 1.0])
+        else:
+            phi = rng.uniform(0, 2 * math.pi)
+            direction = np.array([math.cos(phi), math.sin(phi)])
+        target = p + d * direction
+        if np.all(target >= lo) and np.all(target <= hi):
+            return target
+    return rng.uniform(lo, hi)
+
+
+def _safe_velocity(
+    rng: np.random.Generator, p: np.ndarray, lo: np.ndarray, hi: np.ndarray, vmax: float, amax: float, jmax: float
+) -> np.ndarray:
+    """A random pass-through velocity at ``p`` from which each axis can stop before the box's edge."""
+    v = rng.uniform(-vmax, vmax, size=len(p))
+    for i in range(len(p)):
+        room = (hi[i] - p[i]) if v[i] > 0 else (p[i] - lo[i])
+        while v[i] != 0 and 1.2 * _stop_distance(v[i], amax, jmax) > room:
+            v[i] = 0.0 if abs(v[i]) < 1e-6 else 0.7 * v[i]
+    return v
+
+
+def _verify(traj: Trajectory, limits: Limits) -> None:
+    """Excitation must stay strictly within the machine's limits (the limiter must never act)."""
+    found = check_limits(traj, limits)
+    if found:
+        raise RuntimeError(f"excitation broke a limit (a bug): {found[0].describe()}")
+
+
+# --------------------------------------------------------------------------- regular shapes
+
+
+def shapes(
+    rng: np.random.Generator,
+    duration_s: float,
+    limits: Limits | None = None,
+    config: dict[str, Any] | None = None,
+) -> Trajectory:
+    """Circles, polygons and spirals for about ``duration_s`` (s), each at its own constant path speed.
+
+    Each shape starts and ends at rest (jerk-limited ramps along the path); shapes are joined by
+    point-to-point moves. ``meta["shapes"]`` lists each shape's kind, centre, radius and speed.
+    """
+    cfg = config or load_config()
+    lim = limits or default_limits()
+    sc = cfg["shapes"]
+    lo, hi = _box(lim, cfg["workspace_margin_m"])
+    vcap, acap = 0.9 * float(lim.velocity_m_s.min()), 0.9 * float(lim.acceleration_m_s2.min())
+    b = _Builder(rng.uniform(lo, hi), float(cfg["rate_hz"]))
+    kinds = list(sc["weights"])
+    weights = np.array([sc["weights"][k] for k in kinds], dtype=float)
+    drawn: list[dict[str, Any]] = []
+    while b.t < duration_s:
+        # A slow, long shape could run far past the requested duration: draw again (a few times) if so.
+        remaining = max(duration_s - b.t, 2.0)
+        best = None
+        for _ in range(20):
+            kind = kinds[int(rng.choice(len(kinds), p=weights / weights.sum()))]
+            path, speed, info = _draw_shape(rng, kind, lo, hi, sc, vcap, acap / 2)
+            t_est = float(np.sum(np.hypot(*np.diff(path, axis=0).T))) / speed
+            if best is None or t_est < best[0]:
+                best = (t_est, path, speed, info)
+            if t_est <= 1.5 * remaining:
+                break
+        _, path, speed, info = best
+        if np.any(path[0] != b.p):
+            move = _ruckig(
+                b.p,
+                np.zeros(2),
+                path[0],
+                np.zeros(2),
+                min(_logu(rng, sc["transfer_velocity_m_s"]), vcap),
+                min(_logu(rng, sc["transfer_acceleration_m_s2"]), acap),
+                _logu(rng, sc["transfer_jerk_m_s3"]),
+            )
+            b.add(move.duration, _sample(move), path[0])
+        # tangential (ramp) and normal (curve) acceleration are each capped at half the limit
+        a_ramp = min(_logu(rng, sc["ramp_acceleration_m_s2"]), acap / 2)
+        _traverse(b, path, speed, a_ramp, _logu(rng, sc["ramp_jerk_m_s3"]))
+        drawn.append(info)
+    out = b.trajectory({"excitation": "shapes", "shapes": drawn, "duration_s": b.t})
+    _verify(out, lim)
+    return out
+
+
+def _traverse(b: _Builder, path: np.ndarray, speed: float, a_ramp: float, j_ramp: float) -> None:
+    """Follow ``path`` (polyline, N × 2) from rest to rest at constant ``speed`` between ramps."""
+    seg = np.hypot(*np.diff(path, axis=0).T)
+    keep = np.concatenate([[True], seg > 0])
+    path = path[keep]
+    s_knots = np.concatenate([[0.0], np.cumsum(seg[seg > 0])])
+    law = _ruckig(np.zeros(1), np.zeros(1), s_knots[-1:], np.zeros(1), speed, a_ramp, j_ramp)
+    s_at = _sample(law)
+
+    def at(tau: np.ndarray) -> np.ndarray:
+        s = s_at(tau)[:, 0]
+        return np.column_stack([np.interp(s, s_knots, path[:, i]) for i in range(path.shape[1])])
+
+    b.add(law.duration, at, path[-1])
+
+
+def _draw_shape(
+    rng: np.random.Generator,
+    kind: str,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    sc: dict[str, Any],
+    vcap: float,
+    acap: float,
+) -> tuple[np.ndarray, float, dict[str, Any]]:
+    """A random shape that fits in [lo, hi]: its polyline, path speed (m/s, ≤ vcap) and a description.
+
+    The centripetal acceleration at its tightest curve is at most ``acap`` (m/s²).
+    """
+    radius = min(_logu(rng, sc["radius_m"]), 0.5 * float(np.min(hi - lo)))
+    centre = np.array([rng.uniform(lo[i] + radius, hi[i] - radius) for i in range(2)])
+    speed = min(_logu(rng, sc["speed_m_s"]), vcap)
+    a_curve = min(_logu(rng, sc["curve_acceleration_m_s2"]), acap)
+    phi0 = rng.uniform(0, 2 * math.pi)
+    ccw = bool(rng.random() < 0.5)
+    info: dict[str, Any] = {"kind": kind, "centre_m": centre.round(6).tolist(), "radius_m": round(radius, 6)}
+    if kind == "circle":
+        laps = int(rng.integers(sc["laps"][0], sc["laps"][1] + 1))
+        speed = min(speed, math.sqrt(a_curve * radius))
+        theta = phi0 + np.linspace(0, 2 * math.pi * laps, math.ceil(2 * math.pi * laps / ARC_STEP_RAD) + 1)
+        path = centre + radius * np.column_stack([np.cos(theta), np.sin(theta)])
+        info["laps"] = laps
+    elif kind == "polygon":
+        sides = int(rng.integers(sc["polygon_sides"][0], sc["polygon_sides"][1] + 1))
+        laps = int(rng.integers(sc["laps"][0], sc["laps"][1] + 1))
+        turn = 2 * math.pi / sides
+        side = 2 * radius * math.sin(math.pi / sides)
+        fillet_max = 0.45 * side / math.tan(turn / 2)  # the fillet's tangent length stays under half a side
+        speed = min(speed, math.sqrt(a_curve * fillet_max))
+        fillet = speed**2 / a_curve
+        lap = _polygon(centre, radius, sides, phi0, fillet)
+        path = np.vstack([lap] + [lap[1:]] * (laps - 1))
+        info.update(sides=sides, laps=laps, fillet_m=round(fillet, 9))
+    elif kind == "spiral":
+        turns = float(rng.uniform(*sc["spiral_turns"]))
+        r_in = radius * float(rng.uniform(*sc["spiral_inner_ratio"]))
+        theta = np.linspace(0, 2 * math.pi * turns, math.ceil(2 * math.pi * turns / ARC_STEP_RAD) + 1)
+        pitch = (radius - r_in) / (2 * math.pi * turns)  # dr/dθ
+        r = r_in + pitch * theta
+        kappa_max = (r_in**2 + 2 * pitch**2) / (r_in**2 + pitch**2) ** 1.5  # Archimedean spiral, tightest at r_in
+        speed = min(speed, math.sqrt(a_curve / kappa_max))
+        path = centre + r[:, None] * np.column_stack([np.cos(theta + phi0), np.sin(theta + phi0)])
+        if rng.random() < 0.5:
+            path = path[::-1]  # inward
+        info.update(turns=round(turns, 4), inner_radius_m=round(r_in, 6))
+    else:
+        raise PrecompError(f"excite.toml: unknown shape kind {kind!r} (circle, polygon, spiral)")
+    if not ccw:
+        path = _mirror_y(path, centre)
+    info["speed_m_s"] = round(speed, 6)
+    return path, speed, info
+
+
+def _mirror_y(path: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Mirror about the horizontal line through ``centre`` (reverses the sense of rotation)."""
+    out = path.copy()
+    out[:, 1] = 2 * centre[1] - path[:, 1]
+    return out
+
+
+def _polygon(centre: np.ndarray, radius: float, sides: int, phi0: float, fillet: float) -> np.ndarray:
+    """One counter-clockwise lap of a regular polygon with filleted corners, from a side's midpoint back to it."""
+    k = np.arange(sides + 1)
+    verts = centre + radius * np.column_stack(
+        [np.cos(phi0 + 2 * math.pi * k / sides), np.sin(phi0 + 2 * math.pi * k / sides)]
+    )
+    turn = 2 * math.pi / sides
+    d = fillet * math.tan(turn / 2)
+    pts = [(verts[0] + verts[1]) / 2]
+    for i in range(1, sides + 1):
+        v = verts[i % sides]
+        u_in = verts[i % sides] - verts[i - 1]
+        u_in /= np.linalg.norm(u_in)
+        u_out = verts[(i + 1) % sides] - verts[i % sides]
+        u_out /= np.linalg.norm(u_out)
+        t_in = v - d * u_in
+        if fillet > 0:
+            c = t_in + fillet * np.array([-u_in[1], u_in[0]])  # left normal: centre of a CCW arc
+            a0 = math.atan2(*(t_in - c)[::-1])
+            ang = a0 + np.linspace(0, turn, max(2, math.ceil(turn / ARC_STEP_RAD) + 1))
+            pts.extend(c + fillet * np.column_stack([np.cos(ang), np.sin(ang)]))
+        else:
+            pts.append(v)
+    pts.append((verts[0] + verts[1]) / 2)
+    return np.array(pts)
