@@ -1,0 +1,83 @@
+"""Figures, one function per figure. matplotlib is imported inside each function (Agg backend, no display).
+
+Every function writes its figure atomically (temporary name, then rename) to a
+path whose suffix picks the format (``.png``, ``.pdf``, ``.svg``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from precomp._files import atomic_write
+
+if TYPE_CHECKING:
+    from precomp.evaluate import Evaluation
+
+
+def _pyplot() -> Any:
+    """matplotlib.pyplot on the Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig: Any, path: str | Path, dpi: int = 150) -> None:
+    """Write a matplotlib figure atomically; the format follows the suffix (default PNG)."""
+    path = Path(path)
+    fmt = path.suffix.lower().lstrip(".") or "png"
+    with atomic_write(path, "wb") as fh:
+        fig.savefig(fh, format=fmt, dpi=dpi, bbox_inches="tight")
+
+
+def _broken_at_jumps(x: np.ndarray, y: np.ndarray, jump: float) -> tuple[np.ndarray, np.ndarray]:
+    """Insert NaN where x jumps by more than ``jump``, so a line plot does not draw across wrap-arounds."""
+    cut = np.flatnonzero(np.abs(np.diff(x)) > jump) + 1
+    return np.insert(x.astype(float), cut, np.nan), np.insert(y.astype(float), cut, np.nan)
+
+
+def plot_evaluation(evaluation: Evaluation, path: str | Path, tol_um: float | None = None, title: str = "") -> None:
+    """The part with the output (and reference) in the plane, and deviation (µm) versus progress (mm), as Fig. 10.
+
+    Progress is the arc length of each sample's closest point along the measured
+    contours laid end to end; ``tol_um`` draws the tolerance as a horizontal line.
+    """
+    plt = _pyplot()
+    fig, (ax_xy, ax_dev) = plt.subplots(1, 2, figsize=(12, 5), gridspec_kw={"width_ratios": [1, 1.4]})
+    try:
+        for i, c in enumerate(evaluation.contours):
+            pts = np.vstack([c.points, c.points[:1]]) * 1e3
+            ax_xy.plot(pts[:, 0], pts[:, 1], color="0.6", lw=2.5, label="part" if i == 0 else None)
+        total_mm = sum(c.length for c in evaluation.contours) * 1e3
+        series = [("output", evaluation.output, evaluation.closest, "tab:blue", "-")]
+        if evaluation.reference is not None and evaluation.reference_closest is not None:
+            series.append(("reference", evaluation.reference, evaluation.reference_closest, "tab:orange", "--"))
+        for label, traj, closest, color, style in series:
+            ax_xy.plot(traj.r[:, 0] * 1e3, traj.r[:, 1] * 1e3, style, color=color, lw=0.8, label=label)
+            x, y = _broken_at_jumps(
+                evaluation.part_progress_m(closest) * 1e3, closest.distance_m * 1e6, jump=0.25 * total_mm
+            )
+            ax_dev.plot(x, y, style, color=color, lw=0.8, label=label)
+        if tol_um is not None:
+            ax_dev.axhline(tol_um, color="tab:red", lw=0.8, ls=":", label=f"tolerance {tol_um:g} µm")
+        m = evaluation.metrics.to_um_dict()
+        ax_xy.set(xlabel="x (mm)", ylabel="y (mm)", title=title or "part and trajectories")
+        ax_xy.set_aspect("equal", adjustable="datalim")
+        ax_xy.legend(loc="best", fontsize="small")
+        ax_dev.set(
+            xlabel="progress s (mm)",
+            ylabel="deviation (µm)",
+            xlim=(0, total_mm),
+            title=f"output: L1 {m['l1_um']:.2f} µm, L2 {m['l2_um']:.2f} µm, L∞ {m['linf_um']:.2f} µm",
+        )
+        ax_dev.set_ylim(bottom=0)
+        ax_dev.grid(True, lw=0.3)
+        ax_dev.legend(loc="best", fontsize="small")
+        save_figure(fig, path)
+    finally:
+        plt.close(fig)
