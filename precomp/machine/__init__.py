@@ -1,0 +1,79 @@
+"""What runs a reference: the machine interface, the simulated XY stage, presets, parallel runs.
+
+``load_machine(preset)`` builds the machine a preset describes (``[machine] kind``);
+``run_many`` runs many (reference, seed) pairs on worker processes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from precomp.errors import PrecompError
+from precomp.machine.base import Machine
+from precomp.machine.presets import DEFAULT_PRESET, load_preset
+
+if TYPE_CHECKING:
+    from precomp.logs import Run
+    from precomp.machine.simulated_stage import SimulatedStage
+    from precomp.trajectory import Trajectory
+
+__all__ = ["DEFAULT_PRESET", "Machine", "SimulatedStage", "load_machine", "run_many"]
+
+KINDS = ("simulated_stage", "feed_drive")
+
+
+def __getattr__(name: str) -> Any:
+    if name == "SimulatedStage":  # lazy: importing precomp.machine stays cheap (scipy, numba load on use)
+        from precomp.machine.simulated_stage import SimulatedStage
+
+        return SimulatedStage
+    raise AttributeError(name)
+
+
+def load_machine(preset_name_or_path: str | Path | dict[str, Any] = DEFAULT_PRESET) -> Machine:
+    """The machine described by a bundled preset name, a TOML path or an already-parsed preset dict."""
+    preset = preset_name_or_path if isinstance(preset_name_or_path, dict) else load_preset(preset_name_or_path)
+    kind = preset.get("machine", {}).get("kind")
+    if kind == "simulated_stage":
+        from precomp.machine.simulated_stage import SimulatedStage
+
+        return SimulatedStage(preset)
+    if kind == "feed_drive":
+        from precomp.machine.feed_drive import FeedDrive
+
+        return FeedDrive(preset)
+    raise PrecompError(f"machine preset kind {kind!r} is not supported (known: {', '.join(KINDS)})")
+
+
+_CACHE: dict[str, Machine] = {}
+
+
+def _run_one(preset: dict[str, Any], reference: Trajectory, seed: int) -> Run:
+    """Worker side of :func:`run_many`: one machine per preset per process, reused."""
+    from precomp.machine.presets import preset_hash
+
+    key = preset_hash(preset)
+    if key not in _CACHE:
+        _CACHE[key] = load_machine(preset)
+    return _CACHE[key].run(reference, seed)
+
+
+def run_many(machine: Machine, references: Sequence[Trajectory], seeds: Sequence[int], workers: int = 1) -> list[Run]:
+    """Run ``references[i]`` with ``seeds[i]`` on ``machine``; ``workers`` > 1 uses that many processes.
+
+    Results come back in the order of ``references``; the same seeds give the same runs whatever the
+    number of workers.
+    """
+    if len(references) != len(seeds):
+        raise PrecompError(f"run_many: {len(references)} references but {len(seeds)} seeds")
+    if workers <= 1 or len(references) <= 1:
+        return [machine.run(ref, int(seed)) for ref, seed in zip(references, seeds, strict=True)]
+    from precomp._workers import worker_pool
+
+    with worker_pool(min(workers, len(references))) as pool:
+        futures = [
+            pool.submit(_run_one, machine.preset, ref, int(seed)) for ref, seed in zip(references, seeds, strict=True)
+        ]
+        return [f.result() for f in futures]
