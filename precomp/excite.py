@@ -247,9 +247,14 @@ def _safe_velocity(
     return v
 
 
-def _verify(traj: Trajectory, limits: Limits) -> None:
-    """Excitation must stay strictly within the machine's limits (the limiter must never act)."""
-    found = check_limits(traj, limits)
+def _verify(traj: Trajectory, limits: Limits, position_only: bool = False) -> None:
+    """Excitation must stay within the machine's limits; ``position_only`` lets the setpoint limiter act.
+
+    Sharp constant-speed polygons (like the paper's baselines of parts) need the limiter at their
+    corners and starts; models must see that behaviour to predict baselines. Everything else stays
+    strictly within all limits.
+    """
+    found = [v for v in check_limits(traj, limits) if v.kind == "position" or not position_only]
     if found:
         raise RuntimeError(f"excitation broke a limit (a bug): {found[0].describe()}")
 
@@ -290,6 +295,12 @@ def shapes(
             if t_est <= 1.5 * remaining:
                 break
         _, path, speed, info = best
+        sharp = bool(rng.random() < sc["sharp_fraction"])
+        if sharp:
+            # the paper's baseline on a part: sharp corners at constant speed, starting with a velocity step
+            path = _polygon(*_sharp_polygon_args(rng, path, info))
+            speed = min(_logu(rng, sc["sharp_speed_m_s"]), vcap)
+            info.update(kind="sharp_polygon", speed_m_s=round(speed, 6), fillet_m=0.0)
         if np.any(path[0] != b.p):
             move = _ruckig(
                 b.p,
@@ -301,13 +312,41 @@ def shapes(
                 _logu(rng, sc["transfer_jerk_m_s3"]),
             )
             b.add(move.duration, _sample(move), path[0])
-        # tangential (ramp) and normal (curve) acceleration are each capped at half the limit
-        a_ramp = min(_logu(rng, sc["ramp_acceleration_m_s2"]), acap / 2)
-        _traverse(b, path, speed, a_ramp, _logu(rng, sc["ramp_jerk_m_s3"]))
+        if sharp:
+            _traverse_constant(b, path, speed)
+            b.hold(float(rng.uniform(0.05, 0.3)))
+        else:
+            # tangential (ramp) and normal (curve) acceleration are each capped at half the limit
+            a_ramp = min(_logu(rng, sc["ramp_acceleration_m_s2"]), acap / 2)
+            _traverse(b, path, speed, a_ramp, _logu(rng, sc["ramp_jerk_m_s3"]))
         drawn.append(info)
     out = b.trajectory({"excitation": "shapes", "shapes": drawn, "duration_s": b.t})
-    _verify(out, lim)
+    _verify(out, lim, position_only=any(d["kind"] == "sharp_polygon" for d in drawn))
     return out
+
+
+def _sharp_polygon_args(
+    rng: np.random.Generator, path: np.ndarray, info: dict[str, Any]
+) -> tuple[np.ndarray, float, int, float, float]:
+    """Centre, circumradius, sides, phase and zero fillet of a sharp polygon in the drawn shape's place."""
+    centre = np.asarray(info["centre_m"], dtype=float)
+    radius = float(np.max(np.hypot(*(path - centre).T)))
+    sides = int(rng.integers(3, 9))
+    return centre, radius, sides, float(rng.uniform(0, 2 * math.pi)), 0.0
+
+
+def _traverse_constant(b: _Builder, path: np.ndarray, speed: float) -> None:
+    """Follow ``path`` at constant ``speed`` (m/s) from the first sample on, like the paper's baseline r(t) = Ξ(vt)."""
+    seg = np.hypot(*np.diff(path, axis=0).T)
+    keep = np.concatenate([[True], seg > 0])
+    path = path[keep]
+    s_knots = np.concatenate([[0.0], np.cumsum(seg[seg > 0])])
+
+    def at(tau: np.ndarray) -> np.ndarray:
+        s = np.minimum(tau * speed, s_knots[-1])
+        return np.column_stack([np.interp(s, s_knots, path[:, i]) for i in range(path.shape[1])])
+
+    b.add(s_knots[-1] / speed, at, path[-1])
 
 
 def _traverse(b: _Builder, path: np.ndarray, speed: float, a_ramp: float, j_ramp: float) -> None:

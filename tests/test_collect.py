@@ -79,11 +79,23 @@ def test_excitation_is_within_limits_and_workspace_margin(make: Any) -> None:
 
 def test_excitation_respects_tighter_limits() -> None:
     tight = Limits.from_values([[-0.05, 0.05], [-0.02, 0.1]], 0.2, 2.0)
+    smooth = copy.deepcopy(load_config())
+    smooth["shapes"]["sharp_fraction"] = 0.0
     for make in (random_trajectory, shapes):
-        traj = make(np.random.default_rng(5), 10.0, tight)
+        traj = make(np.random.default_rng(5), 10.0, tight, smooth)
         assert check_limits(traj, tight) == []
         vel, acc = derivatives(traj)
         assert np.abs(acc).max() <= 2.0 and np.abs(vel).max() <= 0.2
+
+
+def test_only_sharp_polygons_exceed_the_acceleration_limit() -> None:
+    """Sharp constant-speed polygons (baseline-like) may make the limiter act; nothing else does, velocity never."""
+    for seed in range(4):
+        traj = shapes(np.random.default_rng(seed), 15.0)
+        kinds = [v.kind for v in check_limits(traj, default_limits())]
+        assert "position" not in kinds and "velocity" not in kinds
+        if kinds:
+            assert any(d["kind"] == "sharp_polygon" for d in traj.meta["shapes"])
 
 
 def test_excitation_is_deterministic_for_a_seed() -> None:
@@ -107,7 +119,7 @@ def test_excitation_is_varied() -> None:
     kinds = set()
     for seed in range(4):
         kinds |= {s["kind"] for s in shapes(np.random.default_rng(seed), 15.0).meta["shapes"]}
-    assert kinds == {"circle", "polygon", "spiral"}
+    assert kinds == {"circle", "polygon", "spiral", "sharp_polygon"}
 
 
 # --------------------------------------------------------------------------- plan and collect

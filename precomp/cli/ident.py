@@ -1,9 +1,252 @@
-"""CLI commands of this group (filled in by the issue that owns them)."""
+"""Identification commands: ``precomp identify`` (closed-loop LTI model); more are added by ``register``."""
 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
+from typing import Any
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this group's commands to the ``precomp`` parser."""
+    _register_identify(sub)
+    _register_train(sub)
+
+
+# --------------------------------------------------------------------------- identify
+
+
+def _register_identify(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "identify",
+        help="identify the closed-loop LTI model (reference -> position) from run logs",
+        description=(
+            "Identify a continuous-time state-space model of the closed loop, reference -> measured position, "
+            "by subspace identification (PO-MOESP, streamed block-wise QR) from MCAP run logs (files or "
+            "directories of them), and write it as JSON. Prints a fit report: singular values, poles, DC gain, "
+            "free-run simulation error per axis. Defaults: precomp/ident/lti.toml."
+        ),
+    )
+    p.add_argument("data", nargs="+", type=Path, metavar="DATA", help="MCAP run logs or directories of them")
+    p.add_argument("-o", "--output", type=Path, required=True, help="model file to write (e.g. models/lti.json)")
+    p.add_argument("--order", type=int, default=None, help="state dimension (default 4)")
+    p.add_argument("--horizon", type=int, default=None, help="past/future block rows in samples (default 20)")
+    p.add_argument(
+        "--preset",
+        default=None,
+        help="machine preset (name or TOML) the data come from; default: the one recorded in the runs",
+    )
+    p.add_argument("--feedthrough", action="store_true", help="estimate a direct feedthrough D (default D = 0)")
+    p.add_argument(
+        "--refine",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="output-error refinement after the subspace estimate (default: on, see lti.toml)",
+    )
+    p.add_argument("--json", action="store_true", help="print the fit report as one JSON object instead")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_identify)
+
+
+def cmd_identify(args: argparse.Namespace) -> int:
+    """``precomp identify DATA... -o models/lti.json``."""
+    from tqdm import tqdm
+
+    from precomp.errors import PrecompError
+    from precomp.ident.io import expand_data_paths, machine_info, machine_of_runs, model_metadata
+    from precomp.ident.lti import SubspaceIdentifier
+    from precomp.logs import read_run
+
+    paths = expand_data_paths(args.data, ".mcap")
+    runs = [read_run(p) for p in tqdm(paths, desc="reading", unit="file", disable=args.no_progress, file=sys.stderr)]
+    machine = machine_of_runs(runs)
+    if args.preset is not None:
+        given = machine_info(args.preset)
+        if machine["preset_hash"] is not None and machine["preset_hash"] != given["preset_hash"]:
+            raise PrecompError(
+                f"the runs were made on preset {machine['machine']} (hash {machine['preset_hash']}), "
+                f"not {given['machine']} (hash {given['preset_hash']})"
+            )
+        machine = given
+    options: dict[str, Any] = {"progress": not args.no_progress}
+    for key in ("order", "horizon", "refine"):
+        if getattr(args, key) is not None:
+            options[key] = getattr(args, key)
+    if args.feedthrough:
+        options["feedthrough"] = True
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the report lists them
+        ident = SubspaceIdentifier(**options)
+        model = ident.fit(runs)
+    model = model.with_meta(**model_metadata(machine, paths))
+    model.save(args.output)
+    report = {"output": str(args.output), **model.fit_report(), "meta": model.meta, "timing_s": ident.timing_}
+    if args.json:
+        from precomp.cli._common import print_json
+
+        print_json(report)
+    else:
+        print(format_report(report))
+    return 0
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The fit report of ``LTIModel.fit_report()`` as readable text (µm, Hz)."""
+    lines = [
+        f"model: {report.get('output', '')}  order {report['order']}, {report.get('method', '')}, "
+        f"horizon {report.get('horizon')}, {report.get('n_runs')} runs, {report.get('n_samples')} samples "
+        f"at {report['rate_hz']:g} Hz",
+    ]
+    s = report.get("singular_values", [])
+    if s:
+        s0 = s[0] or 1.0
+        shown = ", ".join(f"{v / s0:.3g}" for v in s[: 2 * report["order"] + 2])
+        lines.append(f"singular values (relative): {shown}")
+    lines.append("poles:")
+    for p in report["poles"]:
+        lines.append(
+            f"  {p['re']:+10.3f} {p['im']:+10.3f}j rad/s   {p['freq_hz']:8.3f} Hz   damping {p['damping']:.3f}"
+        )
+    gain = "; ".join(" ".join(f"{v:.5f}" for v in row) for row in report["dc_gain"])
+    lines.append(f"DC gain: [{gain}]  (max deviation from I {report['dc_gain_error']:.2e})")
+    lines.append("free-run simulation error on the data:")
+    for axis, f in report.get("fit", {}).items():
+        lines.append(f"  {axis}: {f['rms_um']:.3f} um RMS, fit {f['fit_percent']:.4f} %")
+    if report.get("refine", {}).get("enabled"):
+        sub = ", ".join(f"{v:.3f}" for v in report.get("subspace_rms_um", []))
+        lines.append(f"  (subspace model before the output-error refinement: {sub} um RMS)")
+    if "timing_s" in report:
+        lines.append("time: " + ", ".join(f"{k} {v:.1f}" for k, v in report["timing_s"].items()))
+    for w in report.get("warnings", []):
+        lines.append(f"warning: {w}")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- train (per-axis ANNs)
+
+
+def _register_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train the per-axis ANN models (reference history -> next position) from run logs",
+        description=(
+            "Train one MLP per axis (the paper's Fig. 4: 200 samples of reference at 400 Hz -> the next position) "
+            "on MCAP run logs (files or directories of them), holding out 20 %% of the runs for validation, and "
+            "write ann_<axis>.pt and metadata.json into the output folder. Defaults: precomp/ident/ann.toml."
+        ),
+    )
+    p.add_argument("data", nargs="+", type=Path, metavar="DATA", help="MCAP run logs or directories of them")
+    p.add_argument("-o", "--output", type=Path, required=True, metavar="DIR", help="model folder, e.g. models/")
+    p.add_argument("--axes", default=None, help="comma-separated axes to train, e.g. x,y (default: all)")
+    p.add_argument("--epochs", type=int, default=None, help="maximum epochs (default from ann.toml)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the split, initialisation and batches")
+    p.add_argument("--batch-size", type=int, default=None, help="windows per step")
+    p.add_argument("--lr", type=float, default=None, help="initial Adam learning rate")
+    p.add_argument("--max-time-s", type=float, default=None, help="training budget per axis, s (0 = none)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads while training (0 = torch's)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default: CUDA if present")
+    p.add_argument(
+        "--generations",
+        type=int,
+        default=1,
+        help="training -> optimization -> retraining cycles (the paper's 3.3.2; > 1 needs precomp.optimize)",
+    )
+    p.add_argument("--preset", default=None, help="machine preset for the generations' runs (default: the data's)")
+    p.add_argument("--json", action="store_true", help="print the metadata as one JSON object")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_train)
+
+    v = sub.add_parser(
+        "validate-models",
+        help="prediction errors of the LTI and ANN models (the paper's Table 2a), um",
+        description=(
+            "Prediction error mean and std per axis (um) of the linear and the ANN models on (a) the ANN's "
+            "validation runs (with --data) and (b) the baselines of the five test geometries at the paper's "
+            "times run on the simulated stage. Defaults: precomp/ident/validate.toml."
+        ),
+    )
+    v.add_argument("--models", type=Path, default=None, help="model folder (default: the shipped models/)")
+    v.add_argument("--data", type=Path, nargs="+", default=None, help="the runs the models were trained on")
+    v.add_argument("--preset", default=None, help="machine preset (default: the one recorded in the models)")
+    v.add_argument("--json", action="store_true", help="print one JSON object")
+    v.add_argument("--no-progress", action="store_true", help="no progress bars")
+    v.set_defaults(func=cmd_validate_models)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """``precomp train DATA... -o models/``."""
+    from precomp.ident.ann import train
+
+    options: dict[str, Any] = {"device": args.device}
+    for key in ("epochs", "seed", "batch_size", "lr", "max_time_s", "threads"):
+        if getattr(args, key) is not None:
+            options[key] = getattr(args, key)
+    axes = [a.strip() for a in args.axes.split(",") if a.strip()] if args.axes else None
+    meta = train(
+        args.data,
+        args.output,
+        axes=axes,
+        generations=args.generations,
+        preset=args.preset,
+        progress=not args.no_progress,
+        **options,
+    )
+    if args.json:
+        from precomp.cli._common import print_json
+
+        print_json(meta)
+        return 0
+    print(f"models: {args.output}  machine {meta['machine']} ({meta['preset_hash']}), {meta['n_files']} runs")
+    for axis, a in meta["axes"].items():
+        v = a["validation"]
+        print(
+            f"  {axis}: {a['file']}  validation error mean {v['mean_um']:+.2f} um, std {v['std_um']:.2f} um "
+            f"({len(v['runs'])} runs, {v['n_samples']} samples), {a['epochs_run']} epochs in {a['train_time_s']:.0f} s"
+        )
+    return 0
+
+
+def _default_models_dir() -> Path:
+    """The shipped models: ``models/`` of a source checkout, else the copy bundled in the wheel."""
+    import precomp
+
+    root = Path(precomp.__file__).resolve().parent
+    for candidate in (root.parent / "models", root / "_bundled" / "models"):
+        if (candidate / "metadata.json").is_file():
+            return candidate
+    return root.parent / "models"
+
+
+def cmd_validate_models(args: argparse.Namespace) -> int:
+    """``precomp validate-models [--json]``."""
+    from precomp.ident.validate import validate_models
+
+    machine = None
+    if args.preset is not None:
+        from precomp.machine import load_machine
+
+        machine = load_machine(args.preset)
+    folder = args.models or _default_models_dir()
+    report = validate_models(folder, machine=machine, data=args.data, progress=not args.no_progress)
+    if args.json:
+        from precomp.cli._common import print_json
+
+        print_json(report)
+        return 0
+    print(f"models: {folder}  machine {report['machine']['machine']}")
+    sections = [("validation split", report["validation"])]
+    sections += [(f"geometry baselines, a_max {k}", t) for k, t in report["geometries_by_amax"].items()]
+    for title, table in sections:
+        print(f"{title}:")
+        for model in ("lti", "ann"):
+            if not table or table.get(model) is None:
+                print(f"  {model}: (not available)")
+                continue
+            cells = "  ".join(
+                f"{a}: mean {s['mean_um']:+8.2f} std {s['std_um']:8.2f} um" for a, s in table[model].items()
+            )
+            print(f"  {model}: {cells}")
+    return 0

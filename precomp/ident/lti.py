@@ -1,0 +1,882 @@
+"""Closed-loop LTI model of the machine, reference -> measured position, by subspace identification.
+
+The paper (§3.1) models the closed loop as a continuous-time state-space model
+``dz/dt = A z + B r``, ``gamma = C z + D r`` with a 4-state hidden ``z``, identified with MATLAB's
+n4sid. Here:
+
+1. **PO-MOESP** (past-outputs MOESP, Verhaegen 1994) estimates the extended observability matrix,
+   hence A and C, from the R factor of the block-Hankel data matrix ``[U_f; U_p; Y_p; Y_f]``.
+   That R factor is accumulated by block-wise QR over all runs, chunk by chunk
+   (``R = qr([R; new rows])``), so memory does not grow with the amount of data and runs of any
+   length are stacked as separate experiments. PO-MOESP rather than N4SID: its weighting gives a
+   consistent A, C for white output noise and for the coloured process noise of a closed loop
+   seen from the reference (the reference is uncorrelated with the noise), and it needs only
+   one SVD of one block of the R factor.
+2. **B and D** by linear least squares on the simulation error (streamed QR again), with each run
+   starting at rest: the initial state is the steady state of the run's first reference sample,
+   which is linear in B, so no initial state per run is estimated.
+3. Optionally (default) an **output-error refinement**: scipy ``least_squares`` on the free-run
+   simulation error, from the subspace model, on a bounded subset of whole runs.
+4. **Continuous time** by the exact inverse of the zero-order hold (matrix logarithm of the
+   augmented ``[[Ad, Bd], [0, I]]``); discrete poles on the negative real axis have no real
+   logarithm and are refused.
+
+All signals are absolute positions in m (the closed loop's DC gain is about I); times in s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tomllib
+import warnings
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+from precomp._files import atomic_write
+from precomp.errors import PrecompError
+
+FORMAT = "precomp.lti/1"
+DEFAULTS_PATH = Path(__file__).with_name("lti.toml")
+DEFAULTS: dict[str, Any] = tomllib.loads(DEFAULTS_PATH.read_text(encoding="utf-8"))
+
+#: samples per block of the block-wise simulator (one Python step per block)
+_SIM_BLOCK = 64
+#: samples per chunk when streaming a run through a simulation
+_SIM_CHUNK = 1 << 16
+
+Pair = tuple[np.ndarray, np.ndarray]
+
+
+# --------------------------------------------------------------------------- discrete simulation
+
+
+def _block_operators(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, L: int) -> tuple[np.ndarray, ...]:
+    """Lifted operators of a batch of discrete systems over blocks of L samples.
+
+    Shapes: A (p,n,n), B (p,n,nu), C (p,ny,n), D (p,ny,nu). Returns
+    ``AL`` (p,n,n) = A^L, ``G`` (p,n,L*nu) mapping a block's inputs to the next block's start state,
+    ``O`` (p,L*ny,n) mapping a block's start state to its outputs and ``T`` (p,L*ny,L*nu), the
+    block Toeplitz matrix of Markov parameters (D on the diagonal).
+    """
+    p, n, nu = B.shape
+    ny = C.shape[1]
+    powers = np.empty((p, L + 1, n, n))
+    powers[:, 0] = np.eye(n)
+    for k in range(1, L + 1):
+        powers[:, k] = powers[:, k - 1] @ A
+    O = np.einsum("pyn,pknm->pkym", C, powers[:, :L]).reshape(p, L * ny, n)  # noqa: E741
+    AB = powers[:, :L] @ B[:, None]  # (p, L, n, nu): A^k B
+    G = AB[:, ::-1].transpose(0, 2, 1, 3).reshape(p, n, L * nu)  # input s -> A^(L-1-s) B
+    markov = np.concatenate([D[:, None], np.einsum("pyn,pknu->pkyu", C, AB[:, : L - 1])], axis=1)  # (p,L,ny,nu)
+    k_idx, s_idx = np.meshgrid(np.arange(L), np.arange(L), indexing="ij")
+    lag = k_idx - s_idx
+    T = markov[:, np.clip(lag, 0, None)]  # (p, L, L, ny, nu) indexed [k, s]
+    T = np.where((lag >= 0)[None, :, :, None, None], T, 0.0)
+    T = T.transpose(0, 1, 3, 2, 4).reshape(p, L * ny, L * nu)
+    return powers[:, L], G, O, T
+
+
+def simulate_discrete_batch(
+    A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, u: np.ndarray, x0: np.ndarray, block: int = _SIM_BLOCK
+) -> tuple[np.ndarray, np.ndarray]:
+    """Simulate p discrete systems ``x+ = A x + B u``, ``y = C x + D u`` on one input sequence.
+
+    ``u`` is N × nu, ``x0`` is p × n. Returns outputs (p, N, ny) and final states (p, n) (the state
+    after the last sample, to continue a simulation chunk by chunk). Exact (up to rounding): the
+    recursion runs block by block (one Python step per ``block`` samples), inside a block it is a
+    matrix product with the lifted operators.
+    """
+    u = np.asarray(u, dtype=float)
+    N, nu = u.shape
+    p, n, _ = A.shape
+    ny = C.shape[1]
+    L = max(1, min(block, N))
+    nb = -(-N // L)
+    upad = np.concatenate([u, np.repeat(u[-1:], nb * L - N, axis=0)]) if nb * L > N else u
+    U = upad.reshape(nb, L * nu)
+    AL, G, O, T = _block_operators(A, B, C, D, L)  # noqa: E741
+    V = np.einsum("bj,pnj->pbn", U, G)
+    X = np.empty((p, nb + 1, n))
+    X[:, 0] = x0
+    ALt = AL.transpose(0, 2, 1)
+    for b in range(nb):
+        X[:, b + 1] = np.einsum("pn,pnm->pm", X[:, b], ALt) + V[:, b]
+    Y = np.einsum("pbn,pkn->pbk", X[:, :nb], O) + np.einsum("bj,pkj->pbk", U, T)
+    Y = Y.reshape(p, nb * L, ny)[:, :N]
+    if nb * L == N:
+        x_end = X[:, nb]
+    else:  # the padded tail ran past the end: step from the last block's start to sample N
+        m = N - (nb - 1) * L
+        x_end = X[:, nb - 1]
+        ub = u[(nb - 1) * L :]
+        for k in range(m):
+            x_end = np.einsum("pnm,pm->pn", A, x_end) + B @ ub[k]
+    return Y, x_end
+
+
+def simulate_discrete(
+    Ad: np.ndarray, Bd: np.ndarray, C: np.ndarray, D: np.ndarray, u: np.ndarray, x0: np.ndarray | None = None
+) -> np.ndarray:
+    """Outputs (N × ny) of one discrete system from ``x0`` (default: the steady state of ``u[0]``)."""
+    u = _as_2d(u)
+    if x0 is None:
+        x0 = steady_state(Ad, Bd, u[0])
+    y, _ = simulate_discrete_batch(Ad[None], Bd[None], C[None], D[None], u, np.asarray(x0, float)[None])
+    return y[0]
+
+
+def steady_state(Ad: np.ndarray, Bd: np.ndarray, u0: np.ndarray) -> np.ndarray:
+    """The discrete state at rest under the constant input ``u0``: (I - Ad) x = Bd u0."""
+    n = Ad.shape[-1]
+    return np.linalg.solve(np.eye(n) - Ad, Bd @ np.asarray(u0, float))
+
+
+# --------------------------------------------------------------------------- continuous <-> discrete
+
+
+def c2d(A: np.ndarray, B: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation at period ``dt_s``: (Ad, Bd)."""
+    n, nu = B.shape
+    M = np.zeros((n + nu, n + nu))
+    M[:n, :n] = A
+    M[:n, n:] = B
+    E = scipy.linalg.expm(M * dt_s)
+    return E[:n, :n], E[:n, n:]
+
+
+def d2c(Ad: np.ndarray, Bd: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of :func:`c2d` (matrix logarithm of the augmented ZOH matrix): continuous (A, B).
+
+    Raises PrecompError when Ad has eigenvalues on or near the negative real axis (no real
+    continuous-time model has them) or near 0.
+    """
+    n, nu = Bd.shape
+    lam = np.linalg.eigvals(Ad)
+    bad = lam[(np.abs(lam.imag) < 1e-6 * np.maximum(1.0, np.abs(lam))) & (lam.real <= 1e-9)]
+    if bad.size:
+        raise PrecompError(
+            "the identified discrete model has poles on the negative real axis or at 0 "
+            f"({', '.join(f'{z.real:.4g}' for z in bad)}): no continuous-time equivalent; "
+            "try a lower --order or a longer --horizon"
+        )
+    M = np.eye(n + nu)
+    M[:n, :n] = Ad
+    M[:n, n:] = Bd
+    Lg = scipy.linalg.logm(M) / dt_s
+    if np.iscomplexobj(Lg):
+        if np.max(np.abs(Lg.imag)) > 1e-8 * max(1.0, float(np.max(np.abs(Lg.real)))):
+            raise PrecompError("the identified discrete model has no real matrix logarithm (no continuous equivalent)")
+        Lg = Lg.real
+    return Lg[:n, :n].copy(), Lg[:n, n:].copy()
+
+
+# --------------------------------------------------------------------------- the model
+
+
+@dataclass(frozen=True, eq=False)
+class LTIModel:
+    """A continuous-time closed-loop model ``dz/dt = A z + B r``, ``gamma = C z + D r`` (SI units).
+
+    ``r`` is the reference (n_u = number of axes, m), ``gamma`` the position (n_y, m). ``dt_s`` is the
+    sample period of the data it was identified from; ``axes`` names the outputs (default x, y, z);
+    ``singular_values`` are those of PO-MOESP that justify the order; ``report`` is the fit report;
+    ``meta`` holds provenance (machine preset and hash, data-set hash, precomp version).
+    The model has no stored initial state: every simulation starts at rest at its first input.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    dt_s: float
+    axes: tuple[str, ...] = ()
+    singular_values: tuple[float, ...] = ()
+    report: dict[str, Any] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        mats = {k: np.array(getattr(self, k), dtype=float, ndmin=2) for k in "ABCD"}
+        n = mats["A"].shape[0]
+        nu = mats["B"].shape[1] if mats["B"].size else 0
+        ny = mats["C"].shape[0]
+        if mats["A"].shape != (n, n) or mats["B"].shape != (n, nu) or mats["C"].shape != (ny, n):
+            raise PrecompError(f"LTI model: inconsistent shapes {[m.shape for m in mats.values()]}")
+        if mats["D"].shape != (ny, nu):
+            raise PrecompError(f"LTI model: D must be {ny} x {nu}, got {mats['D'].shape}")
+        if not all(np.all(np.isfinite(m)) for m in mats.values()):
+            raise PrecompError("LTI model: non-finite matrix entries")
+        if not (self.dt_s > 0 and math.isfinite(self.dt_s)):
+            raise PrecompError(f"LTI model: sample period must be positive, got {self.dt_s}")
+        for k, m in mats.items():
+            m.setflags(write=False)
+            object.__setattr__(self, k, m)
+        axes = tuple(str(a) for a in self.axes) or _default_axes(ny)
+        if len(axes) != ny:
+            raise PrecompError(f"LTI model: {len(axes)} axis names for {ny} outputs")
+        object.__setattr__(self, "axes", axes)
+        object.__setattr__(self, "singular_values", tuple(float(s) for s in self.singular_values))
+
+    @property
+    def order(self) -> int:
+        """State dimension."""
+        return self.A.shape[0]
+
+    @property
+    def n_inputs(self) -> int:
+        """Number of inputs (reference axes)."""
+        return self.B.shape[1]
+
+    @property
+    def n_outputs(self) -> int:
+        """Number of outputs (measured axes)."""
+        return self.C.shape[0]
+
+    def discretize(self, rate_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Exact zero-order-hold discretisation at ``rate_hz``: (Ad, Bd, C, D)."""
+        Ad, Bd = c2d(self.A, self.B, 1.0 / rate_hz)
+        return Ad, Bd, np.array(self.C), np.array(self.D)
+
+    def simulate(self, u: np.ndarray, rate_hz: float | None = None) -> np.ndarray:
+        """Positions (N × n_y, m) for the reference ``u`` (N × n_u, m) held constant over each sample.
+
+        Zero-order hold at ``rate_hz`` (default: the data's rate); starts at rest at ``u[0]`` (the
+        machine waits at the first reference point before it starts).
+        """
+        u = _as_2d(u)
+        if u.shape[1] != self.n_inputs:
+            raise PrecompError(f"LTI model has {self.n_inputs} inputs, reference has {u.shape[1]} axes")
+        rate = 1.0 / self.dt_s if rate_hz is None else float(rate_hz)
+        Ad, Bd, C, D = self.discretize(rate)
+        return simulate_discrete(Ad, Bd, C, D, u)
+
+    def steady_state(self, r0: np.ndarray) -> np.ndarray:
+        """Continuous state at rest under the constant reference ``r0``: A z + B r0 = 0."""
+        return np.linalg.solve(self.A, -self.B @ np.asarray(r0, float))
+
+    def dc_gain(self) -> np.ndarray:
+        """Static gain D - C A^-1 B (n_y × n_u); about I for a position loop."""
+        return self.D - self.C @ np.linalg.solve(self.A, self.B)
+
+    def poles(self) -> np.ndarray:
+        """Continuous-time poles (rad/s, complex), sorted by magnitude."""
+        lam = np.linalg.eigvals(self.A)
+        return lam[np.argsort(np.abs(lam), kind="stable")]
+
+    def is_stable(self) -> bool:
+        """All poles strictly in the left half plane."""
+        return bool(np.all(self.poles().real < 0))
+
+    def fit_report(self) -> dict[str, Any]:
+        """Singular values, poles (Hz, damping), DC gain and the fit per axis, as a JSON-able dict."""
+        return {**_model_summary(self), **self.report}
+
+    # ---- files
+
+    def to_json(self) -> dict[str, Any]:
+        """The model as a JSON-able dict (the ``models/lti.json`` format)."""
+        return {
+            "format": FORMAT,
+            "A": self.A.tolist(),
+            "B": self.B.tolist(),
+            "C": self.C.tolist(),
+            "D": self.D.tolist(),
+            "dt_s": self.dt_s,
+            "order": self.order,
+            "axes": list(self.axes),
+            "singular_values": list(self.singular_values),
+            "report": self.report,
+            "meta": self.meta,
+        }
+
+    @classmethod
+    def from_json(cls, obj: dict[str, Any]) -> LTIModel:
+        """Inverse of :meth:`to_json`; PrecompError on anything else."""
+        if not isinstance(obj, dict) or obj.get("format") != FORMAT:
+            raise PrecompError(f"not an LTI model file (expected format {FORMAT!r})")
+        try:
+            return cls(
+                A=np.array(obj["A"], dtype=float, ndmin=2),
+                B=np.array(obj["B"], dtype=float, ndmin=2),
+                C=np.array(obj["C"], dtype=float, ndmin=2),
+                D=np.array(obj["D"], dtype=float, ndmin=2),
+                dt_s=float(obj["dt_s"]),
+                axes=tuple(obj.get("axes", ())),
+                singular_values=tuple(obj.get("singular_values", ())),
+                report=dict(obj.get("report", {})),
+                meta=dict(obj.get("meta", {})),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise PrecompError(f"invalid LTI model file ({exc})") from None
+
+    def save(self, path: str | Path) -> Path:
+        """Write the model as JSON (temporary name, then renamed). Returns the path."""
+        path = Path(path)
+        with atomic_write(path, "w") as fh:
+            json.dump(self.to_json(), fh, indent=1)
+            fh.write("\n")
+        return path
+
+    def with_meta(self, **meta: Any) -> LTIModel:
+        """A copy with ``meta`` updated."""
+        return dataclasses.replace(self, meta={**self.meta, **meta})
+
+    @classmethod
+    def load(cls, path: str | Path, machine: Any = None) -> LTIModel:
+        """Read a model written by :meth:`save`; with ``machine`` (a Machine, preset dict or name),
+        refuse a model made for another machine preset (see :func:`precomp.ident.io.check_machine`)."""
+        path = Path(path)
+        try:
+            obj = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise PrecompError(f"{path}: no such model file") from None
+        except (OSError, json.JSONDecodeError) as exc:
+            raise PrecompError(f"{path}: cannot read LTI model ({exc})") from None
+        try:
+            model = cls.from_json(obj)
+            if machine is not None:
+                from precomp.ident.io import check_machine
+
+                check_machine(model.meta, machine)
+        except PrecompError as exc:
+            raise PrecompError(f"{path}: {exc}") from None
+        return model
+
+
+def _default_axes(n: int) -> tuple[str, ...]:
+    return ("x", "y", "z")[:n] if n <= 3 else tuple(f"y{i}" for i in range(n))
+
+
+def _model_summary(model: LTIModel) -> dict[str, Any]:
+    lam = model.poles()
+    wn = np.abs(lam)
+    zeta = np.where(wn > 0, -lam.real / np.where(wn > 0, wn, 1), 1.0)
+    G0 = model.dc_gain()
+    n = min(G0.shape)
+    dev = G0.copy()
+    dev[np.arange(n), np.arange(n)] -= 1.0
+    return {
+        "order": model.order,
+        "rate_hz": 1.0 / model.dt_s,
+        "poles": [
+            {"re": float(z.real), "im": float(z.imag), "freq_hz": float(w / (2 * np.pi)), "damping": float(d)}
+            for z, w, d in zip(lam, wn, zeta, strict=True)
+        ],
+        "stable": model.is_stable(),
+        "dc_gain": G0.tolist(),
+        "dc_gain_error": float(np.max(np.abs(dev))),
+        "singular_values": list(model.singular_values),
+    }
+
+
+# --------------------------------------------------------------------------- data handling
+
+
+def _as_2d(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    return a[:, None] if a.ndim == 1 else a
+
+
+def _pairs_from(data: Any) -> tuple[list[Pair], float | None, tuple[str, ...] | None]:
+    """Normalise ``data`` (Runs, (u, y) pairs, or one of either) into (u, y) arrays, the rate and axes."""
+    from precomp.logs import Run
+
+    if isinstance(data, Run) or (isinstance(data, tuple) and len(data) == 2 and isinstance(data[0], np.ndarray)):
+        data = [data]
+    pairs: list[Pair] = []
+    rate: float | None = None
+    axes: tuple[str, ...] | None = None
+    for i, item in enumerate(data):
+        if isinstance(item, Run):
+            u, y = item.reference.r, item.measured
+            r_hz, ax = float(item.reference.rate_hz), tuple(item.reference.axes)
+            if rate is not None and not math.isclose(r_hz, rate, rel_tol=1e-9):
+                raise PrecompError(f"run {i}: sampled at {r_hz:g} Hz, the others at {rate:g} Hz")
+            if axes is not None and ax != axes:
+                raise PrecompError(f"run {i}: axes {ax}, the others {axes}")
+            rate, axes = r_hz, ax
+        else:
+            u, y = item
+        u, y = _as_2d(u), _as_2d(y)
+        if u.shape[0] != y.shape[0]:
+            raise PrecompError(f"run {i}: {u.shape[0]} reference samples but {y.shape[0]} measured")
+        if pairs and (u.shape[1] != pairs[0][0].shape[1] or y.shape[1] != pairs[0][1].shape[1]):
+            raise PrecompError(f"run {i}: {u.shape[1]} inputs / {y.shape[1]} outputs, unlike the first run")
+        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
+            raise PrecompError(f"run {i}: non-finite samples")
+        pairs.append((u, y))
+    if not pairs:
+        raise PrecompError("no identification data")
+    return pairs, rate, axes
+
+
+def _chunks(n: int, size: int) -> Iterator[tuple[int, int]]:
+    for a in range(0, n, size):
+        yield a, min(n, a + size)
+
+
+class StreamedR:
+    """The R factor of a tall matrix given block of rows by block of rows: R = qr([R; rows]).
+
+    Only the (ncols × ncols) triangle is kept, so memory is that of one block; R^T R equals the
+    Gram matrix of all rows seen, without ever forming it (no squared condition number).
+    """
+
+    def __init__(self, ncols: int) -> None:
+        self.R = np.zeros((0, ncols))
+        self.rows = 0
+
+    def add(self, rows: np.ndarray) -> None:
+        """Fold more rows into R."""
+        if rows.shape[0] == 0:
+            return
+        self.R = np.linalg.qr(np.vstack([self.R, rows]), mode="r")
+        self.rows += rows.shape[0]
+
+
+def _hankel_rows(u: np.ndarray, y: np.ndarray, p: int, f: int, a: int, b: int) -> np.ndarray:
+    """Rows j = a..b-1 of the transposed block-Hankel matrix ``[U_f; U_p; Y_p; Y_f]^T``.
+
+    Row j uses samples j .. j+p+f-1: past = the first p, future = the last f, each time-major.
+    """
+    w = p + f
+    U = np.lib.stride_tricks.sliding_window_view(u[a : b + w - 1], w, axis=0)  # (b-a, nu, w)
+    Y = np.lib.stride_tricks.sliding_window_view(y[a : b + w - 1], w, axis=0)
+    m = b - a
+
+    def flat(X: np.ndarray, lo: int, hi: int) -> np.ndarray:
+        return X[:, :, lo:hi].transpose(0, 2, 1).reshape(m, -1)
+
+    return np.hstack([flat(U, p, w), flat(U, 0, p), flat(Y, 0, p), flat(Y, p, w)])
+
+
+# --------------------------------------------------------------------------- the identifier
+
+
+_SUB = DEFAULTS["subspace"]
+_REF = DEFAULTS["refine"]
+_CHK = DEFAULTS["checks"]
+
+
+@dataclass
+class SubspaceIdentifier:
+    """PO-MOESP identification of a closed loop from (reference, measured position) runs.
+
+    ``order``: state dimension; ``horizon``: past = future block rows (samples, > order);
+    ``feedthrough``: estimate D (else D = 0); ``refine``: output-error refinement on at most
+    ``refine_max_samples`` samples (whole runs from their start), ``refine_max_nfev`` residual
+    evaluations and ``refine_max_time_s`` seconds (then the best parameters so far are kept);
+    ``chunk_rows``: Hankel rows per QR update. Defaults: ``precomp/ident/lti.toml``.
+    After :meth:`fit`: ``model_`` (an :class:`LTIModel`), ``singular_values_`` and ``timing_`` (s).
+    """
+
+    order: int = _SUB["order"]
+    horizon: int = _SUB["horizon"]
+    feedthrough: bool = _SUB["feedthrough"]
+    refine: bool = _REF["enabled"]
+    refine_max_samples: int = _REF["max_samples"]
+    refine_max_nfev: int = _REF["max_nfev"]
+    refine_max_time_s: float = _REF["max_time_s"]
+    chunk_rows: int = _SUB["chunk_rows"]
+    warn_dc_gain: float = _CHK["warn_dc_gain"]
+    max_dc_gain: float = _CHK["max_dc_gain"]
+    progress: bool = False
+
+    def _check(self) -> None:
+        if self.order < 1:
+            raise PrecompError(f"order must be at least 1, got {self.order}")
+        if self.horizon <= self.order:
+            raise PrecompError(f"horizon ({self.horizon}) must exceed the order ({self.order})")
+        if self.chunk_rows < 1:
+            raise PrecompError("chunk_rows must be positive")
+
+    # ---- steps, public so that tests and benchmarks can use them one by one
+
+    def r_factor(self, pairs: Sequence[Pair]) -> StreamedR:
+        """Accumulate the R factor of the block-Hankel matrix over all runs (block-wise QR)."""
+        k = self.horizon
+        nu, ny = pairs[0][0].shape[1], pairs[0][1].shape[1]
+        acc = StreamedR(2 * k * (nu + ny))
+        for u, y in _progress(pairs, self.progress, "Hankel QR"):
+            rows = u.shape[0] - 2 * k + 1
+            for a, b in _chunks(max(rows, 0), self.chunk_rows):
+                acc.add(_hankel_rows(u, y, k, k, a, b))
+        if acc.rows < acc.R.shape[1]:
+            raise PrecompError(
+                f"too little data: {acc.rows} Hankel columns for {acc.R.shape[1]} rows "
+                f"(runs need more than {2 * k} samples each; lower --horizon or add data)"
+            )
+        return acc
+
+    def observability(self, R: np.ndarray, nu: int, ny: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A, C, all singular values) from the R factor by PO-MOESP."""
+        k, n = self.horizon, self.order
+        L = R.T  # H = L Q^T, lower triangular
+        i1, i2 = k * nu, k * nu + k * (nu + ny)
+        L32 = L[i2:, i1:i2]
+        Us, s, _ = np.linalg.svd(L32, full_matrices=False)
+        if n > len(s):
+            raise PrecompError(f"order {n} exceeds what horizon {k} can resolve ({len(s)})")
+        Gam = Us[:, :n] * np.sqrt(s[:n])
+        C = Gam[:ny]
+        A = np.linalg.lstsq(Gam[:-ny], Gam[ny:], rcond=None)[0]
+        return A, C, s
+
+    @staticmethod
+    def stabilize(A: np.ndarray) -> tuple[np.ndarray, list[str]]:
+        """Reflect discrete poles outside the unit circle to 1/conj(pole); returns (A, what was done).
+
+        A weakly excited mode (a singular value near the noise floor) can come out slightly unstable;
+        the data cannot tell it from its mirror image inside the circle, the optimizer needs stability.
+        """
+        lam, V = np.linalg.eig(A)
+        bad = np.abs(lam) >= 1.0
+        if not np.any(bad):
+            return A, []
+        new = np.where(bad, 1.0 / np.conj(lam), lam)
+        A2 = (V @ np.diag(new) @ np.linalg.inv(V)).real
+        notes = [f"reflected unstable discrete pole {z:.5g} into the unit circle" for z in lam[bad]]
+        return A2, notes
+
+    def input_matrices(self, A: np.ndarray, C: np.ndarray, pairs: Sequence[Pair]) -> tuple[np.ndarray, np.ndarray]:
+        """(B, D) by streamed linear least squares on the simulation error, each run starting at rest."""
+        n, ny, nu = A.shape[0], C.shape[0], pairs[0][0].shape[1]
+        nd = ny * nu if self.feedthrough else 0
+        npar = n * nu + nd
+        # Batch of n systems (A, e_i, C): regressors of B[i, j] are their outputs for input u_j.
+        Ab = np.repeat(A[None], n, axis=0)
+        Eb = np.eye(n)[:, :, None]  # (n, n, 1): B = e_i
+        Cb = np.repeat(C[None], n, axis=0)
+        Db = np.zeros((n, ny, 1))
+        acc = StreamedR(npar + 1)
+        IA = np.eye(n) - A
+        for u, y in _progress(pairs, self.progress, "B, D"):
+            # x0 for input e_i u_j(0) at rest: (I - A)^-1 e_i u_j(0)
+            x = {j: np.linalg.solve(IA, np.eye(n)).T * u[0, j] for j in range(nu)}
+            for a, b in _chunks(u.shape[0], _SIM_CHUNK):
+                cols = []
+                for j in range(nu):
+                    yj, x[j] = simulate_discrete_batch(Ab, Eb, Cb, Db, u[a:b, j : j + 1], x[j])
+                    cols.append(yj)  # (n, m, ny): regressor of B[i, j], per output
+                Phi = np.stack(cols, axis=0)  # (nu, n, m, ny) for B[i, j] at index (j, i)
+                m = b - a
+                X = Phi.transpose(2, 3, 1, 0).reshape(m * ny, n * nu)  # rows (t, out), cols B[i, j] C-order
+                blocks = [X]
+                if nd:
+                    Dreg = np.zeros((m, ny, ny, nu))
+                    for o in range(ny):
+                        Dreg[:, o, o, :] = u[a:b]
+                    blocks.append(Dreg.reshape(m * ny, ny * nu))
+                blocks.append(y[a:b].reshape(m * ny, 1))
+                acc.add(np.hstack(blocks))
+        Rm = acc.R
+        theta = scipy.linalg.lstsq(Rm[:npar, :npar], Rm[:npar, npar])[0]
+        B = theta[: n * nu].reshape(n, nu)
+        D = theta[n * nu :].reshape(ny, nu) if nd else np.zeros((ny, nu))
+        return B, D
+
+    def fit(self, data: Any, dt_s: float | None = None, axes: Sequence[str] | None = None) -> LTIModel:
+        """Identify the model from runs (``Run`` objects or (u, y) array pairs, N × axes, m).
+
+        ``dt_s`` is required for array pairs (Runs carry their rate). Returns the
+        :class:`LTIModel` and keeps it as ``model_``.
+        """
+        import time
+
+        self._check()
+        t_start = time.perf_counter()
+        pairs, rate, run_axes = _pairs_from(data)
+        if rate is None:
+            if dt_s is None:
+                raise PrecompError("dt_s is required when identifying from arrays")
+            rate = 1.0 / dt_s
+        dt = 1.0 / rate
+        nu, ny = pairs[0][0].shape[1], pairs[0][1].shape[1]
+        acc = self.r_factor(pairs)
+        A, C, s = self.observability(acc.R, nu, ny)
+        A, notes = self.stabilize(A)
+        B, D = self.input_matrices(A, C, pairs)
+        t_subspace = time.perf_counter() - t_start
+        subspace_rms = _rms_errors(A, B, C, D, pairs) if self.refine else None
+        refine_info: dict[str, Any] = {"enabled": bool(self.refine)}
+        if self.refine:
+            A, B, C, D, refine_info = _refine_output_error(
+                A,
+                B,
+                C,
+                D,
+                pairs,
+                self.feedthrough,
+                self.refine_max_samples,
+                self.refine_max_nfev,
+                self.refine_max_time_s,
+            )
+            refine_info["enabled"] = True
+        Ac, Bc = d2c(A, B, dt)
+        ax = tuple(axes) if axes is not None else (run_axes or _default_axes(ny))
+        model = LTIModel(Ac, Bc, C, D, dt, ax, tuple(s[: min(len(s), 4 * self.order + 8)]))
+        rms = _rms_errors(*model.discretize(rate), pairs)
+        report = {
+            "method": "PO-MOESP + output-error refinement" if self.refine else "PO-MOESP",
+            "horizon": self.horizon,
+            "feedthrough": self.feedthrough,
+            "n_runs": len(pairs),
+            "n_samples": int(sum(u.shape[0] for u, _ in pairs)),
+            "hankel_columns": acc.rows,
+            "fit": _fit_table(rms, pairs, model.axes),
+            "subspace_rms_um": [float(e * 1e6) for e in (subspace_rms or rms)[0]],
+            "refine": refine_info,
+        }
+        # kept out of the model file, which should not change between identical rebuilds
+        self.timing_ = {"subspace_s": t_subspace, "refine_s": refine_info.pop("time_s", 0.0)}
+        self.timing_["total_s"] = time.perf_counter() - t_start
+        model = LTIModel(Ac, Bc, C, D, dt, model.axes, model.singular_values, report)
+        for note in notes:
+            warnings.warn(note, stacklevel=2)
+        report["warnings"] = notes + _check_model(model, self.warn_dc_gain, self.max_dc_gain)
+        self.model_ = model
+        self.singular_values_ = s
+        return model
+
+
+def identify(data: Any, dt_s: float | None = None, **options: Any) -> LTIModel:
+    """Shorthand for ``SubspaceIdentifier(**options).fit(data, dt_s)``."""
+    return SubspaceIdentifier(**options).fit(data, dt_s)
+
+
+def _progress(items: Sequence[Any], enabled: bool, desc: str) -> Iterable[Any]:
+    if not enabled:
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, desc=desc, unit="run", leave=False)
+
+
+def _check_model(model: LTIModel, warn_dc: float, max_dc: float) -> list[str]:
+    """Refuse unstable models and DC gains far from I; return the warnings for milder deviations."""
+    out: list[str] = []
+    if not model.is_stable():
+        worst = max(model.poles().real)
+        raise PrecompError(f"the identified model is unstable (pole with real part {worst:.3g} rad/s)")
+    summary = _model_summary(model)
+    err = summary["dc_gain_error"]
+    gain = np.array2string(np.asarray(summary["dc_gain"]), precision=4)
+    if model.n_inputs == model.n_outputs and err > max_dc:
+        raise PrecompError(
+            f"the identified closed loop has DC gain {gain}, far from I (max deviation {err:.3g}); "
+            "check the data's units and axes"
+        )
+    if model.n_inputs == model.n_outputs and err > warn_dc:
+        msg = f"DC gain {gain} deviates from I by {err:.3g}"
+        warnings.warn(msg, stacklevel=3)
+        out.append(msg)
+    return out
+
+
+def _rms_errors(
+    A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, pairs: Sequence[Pair]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Free-run simulation over all runs: (RMS error per axis, sum of squared errors, sum of squared deviations)."""
+    ny = C.shape[0]
+    sse = np.zeros(ny)
+    n = 0
+    s1 = np.zeros(ny)
+    s2 = np.zeros(ny)
+    for u, y in pairs:
+        x = steady_state(A, B, u[0])[None]
+        for a, b in _chunks(u.shape[0], _SIM_CHUNK):
+            yh, x = simulate_discrete_batch(A[None], B[None], C[None], D[None], u[a:b], x)
+            sse += np.sum((y[a:b] - yh[0]) ** 2, axis=0)
+            s1 += y[a:b].sum(axis=0)
+            s2 += np.sum(y[a:b] ** 2, axis=0)
+        n += u.shape[0]
+    sst = s2 - s1**2 / n
+    return np.sqrt(sse / n), sse, sst
+
+
+def _fit_table(rms: tuple[np.ndarray, np.ndarray, np.ndarray], pairs: Sequence[Pair], axes: Sequence[str]) -> dict:
+    e, sse, sst = rms
+    fit = 100.0 * (1.0 - np.sqrt(sse / np.maximum(sst, 1e-300)))
+    return {ax: {"rms_um": float(e[i] * 1e6), "fit_percent": float(fit[i])} for i, ax in enumerate(axes)}
+
+
+# --------------------------------------------------------------------------- output-error refinement
+
+
+def _balance(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A balanced realization (equal, diagonal gramians), so that parameters are of similar size."""
+    try:
+        Wc = scipy.linalg.solve_discrete_lyapunov(A, B @ B.T)
+        Wo = scipy.linalg.solve_discrete_lyapunov(A.T, C.T @ C)
+        Lc = np.linalg.cholesky(Wc)
+        Lo = np.linalg.cholesky(Wo)
+        U, s, Vt = np.linalg.svd(Lo.T @ Lc)
+        T = Lc @ Vt.T / np.sqrt(s)
+        Ti = (U / np.sqrt(s)).T @ Lo.T
+        return Ti @ A @ T, Ti @ B, C @ T
+    except (np.linalg.LinAlgError, ValueError):
+        return A, B, C
+
+
+def _segments(pairs: Sequence[Pair], max_samples: int) -> list[Pair]:
+    """Whole runs from their start (they start at rest), the first ones first, at most max_samples in all."""
+    out: list[Pair] = []
+    left = max_samples
+    for u, y in pairs:
+        if left <= 0:
+            break
+        m = min(u.shape[0], left)
+        out.append((u[:m], y[:m]))
+        left -= m
+    return out
+
+
+class _OutOfTime(Exception):
+    pass
+
+
+#: re-centrings of the local coordinates during the output-error refinement
+_REFINE_ROUNDS = 8
+
+
+def _ddlc_basis(theta: np.ndarray, n: int, nu: int, ny: int, sizes: tuple[int, ...]) -> np.ndarray:
+    """Orthonormal basis of the parameter directions orthogonal to the similarity orbit at ``theta``.
+
+    A similarity x -> (I + X) x moves (A, B, C) by (XA - AX, XB, -CX); those n^2 directions leave the
+    input-output behaviour unchanged.
+    """
+    i = np.cumsum((0,) + sizes)
+    A = theta[i[0] : i[1]].reshape(n, n)
+    B = theta[i[1] : i[2]].reshape(n, nu)
+    C = theta[i[2] : i[3]].reshape(ny, n)
+    T = np.zeros((theta.size, n * n))
+    for k in range(n * n):
+        X = np.zeros((n, n))
+        X.flat[k] = 1.0
+        T[:, k] = np.concatenate([(X @ A - A @ X).ravel(), (X @ B).ravel(), (-C @ X).ravel(), np.zeros(sizes[3])])
+    U, sv, _ = np.linalg.svd(T, full_matrices=True)
+    rank = int(np.sum(sv > 1e-10 * sv[0])) if sv.size and sv[0] > 0 else 0
+    return U[:, rank:]
+
+
+def _refine_output_error(
+    A: np.ndarray,
+    B: np.ndarray,
+    C: np.ndarray,
+    D: np.ndarray,
+    pairs: Sequence[Pair],
+    feedthrough: bool,
+    max_samples: int,
+    max_nfev: int,
+    max_time_s: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+    """Minimise the free-run simulation error over (A, B, C[, D]) from the subspace estimate.
+
+    The Jacobian is by forward differences, all perturbed systems simulated as one batch.
+    Falls back to the start model if the result is unstable or not better.
+    """
+    import time
+
+    from scipy.optimize import least_squares
+
+    t0 = time.perf_counter()
+    A, B, C = _balance(A, B, C)
+    n, nu = B.shape
+    ny = C.shape[0]
+    segs = _segments(pairs, max_samples)
+    sizes = (n * n, n * nu, ny * n, ny * nu if feedthrough else 0)
+    scale = float(np.sqrt(np.mean(np.concatenate([y.ravel() - y.mean() for _, y in segs]) ** 2))) or 1.0
+
+    def unpack(theta: np.ndarray) -> tuple[np.ndarray, ...]:
+        P = theta.shape[0]
+        i = np.cumsum((0,) + sizes)
+        Ab = theta[:, i[0] : i[1]].reshape(P, n, n)
+        Bb = theta[:, i[1] : i[2]].reshape(P, n, nu)
+        Cb = theta[:, i[2] : i[3]].reshape(P, ny, n)
+        Db = theta[:, i[3] : i[4]].reshape(P, ny, nu) if feedthrough else np.broadcast_to(D, (P, ny, nu))
+        return Ab, Bb, Cb, Db
+
+    def residuals_batch(theta: np.ndarray) -> np.ndarray:
+        with np.errstate(all="ignore"):
+            return _residuals_batch(theta)
+
+    def _residuals_batch(theta: np.ndarray) -> np.ndarray:
+        Ab, Bb, Cb, Db = unpack(theta)
+        out = []
+        for u, y in segs:
+            try:
+                x0 = np.linalg.solve(np.eye(n) - Ab, (Bb @ u[0])[..., None])[..., 0]
+            except np.linalg.LinAlgError:
+                x0 = np.zeros((theta.shape[0], n))
+            yh, _ = simulate_discrete_batch(Ab, Bb, Cb, np.ascontiguousarray(Db), u, x0, block=32)
+            out.append((yh - y[None]).reshape(theta.shape[0], -1))
+        r = np.concatenate(out, axis=1) / scale
+        return np.nan_to_num(r, nan=1e6, posinf=1e6, neginf=-1e6)
+
+    best: dict[str, Any] = {"cost": np.inf, "theta": None}
+    nfev = 0
+
+    def count() -> None:
+        nonlocal nfev
+        if time.perf_counter() - t0 > max_time_s or nfev >= max_nfev:
+            raise _OutOfTime
+        nfev += 1
+
+    def fun_full(theta: np.ndarray) -> np.ndarray:
+        count()
+        r = residuals_batch(theta[None])[0]
+        cost = 0.5 * float(np.sum(np.square(r, dtype=np.longdouble)))
+        if cost < best["cost"]:
+            best.update(cost=cost, theta=theta.copy())
+        return r
+
+    theta0 = np.concatenate([A.ravel(), B.ravel(), C.ravel()] + ([D.ravel()] if feedthrough else []))
+    cost0 = 0.5 * float(np.sum(fun_full(theta0) ** 2))
+    status: Any = "not started"
+    centre = theta0
+    try:
+        # Data-driven local coordinates (McKelvey): search only across the similarity orbit, in
+        # coordinates re-centred on the current model each round (a full parameterisation has
+        # n^2 directions that change nothing, which slows the search and wastes Jacobian columns).
+        for _ in range(_REFINE_ROUNDS):
+            Q = _ddlc_basis(centre, n, nu, ny, sizes)
+
+            def fun(beta: np.ndarray, Q: np.ndarray = Q, c: np.ndarray = centre) -> np.ndarray:
+                return fun_full(c + Q @ beta)
+
+            def jac(beta: np.ndarray, Q: np.ndarray = Q, c: np.ndarray = centre) -> np.ndarray:
+                h = 1e-7 * max(1.0, float(np.max(np.abs(c))))
+                P = np.repeat((c + Q @ beta)[None], Q.shape[1] + 1, axis=0)
+                P[1:] += h * Q.T
+                R = residuals_batch(P)
+                count()
+                return ((R[1:] - R[0]) / h).T
+
+            before = best["cost"]
+            res = least_squares(fun, np.zeros(Q.shape[1]), jac=jac, method="lm", xtol=1e-8, ftol=1e-6)
+            status = int(res.status)
+            centre = best["theta"]
+            if best["cost"] > before * (1 - 1e-6):
+                break
+    except _OutOfTime:
+        status = "budget reached"
+    theta, cost = best["theta"], best["cost"]
+    A1, B1, C1, D1 = (m[0] for m in unpack(theta[None]))
+    stable = bool(np.all(np.abs(np.linalg.eigvals(A1)) < 1.0))
+    info = {
+        "samples": int(sum(u.shape[0] for u, _ in segs)),
+        "nfev": nfev,
+        "status": status,
+        "cost_ratio": float(cost / cost0) if cost0 > 0 else 1.0,
+        "time_s": time.perf_counter() - t0,
+    }
+    if not stable or not np.isfinite(cost) or cost >= cost0:
+        info["kept_subspace_model"] = True
+        return A, B, C, D, info
+    return A1, B1, C1, np.array(D1), info
