@@ -81,3 +81,49 @@ def plot_evaluation(evaluation: Evaluation, path: str | Path, tol_um: float | No
         save_figure(fig, path)
     finally:
         plt.close(fig)
+
+
+def plot_tradeoff(curves: dict[str, dict[str, np.ndarray]], path: str | Path, title: str = "") -> None:
+    """The precision/time trade-off as Fig. 11: L2 (µm) versus time (s), and time versus a_max (m/s²).
+
+    ``curves``: per group (e.g. ``"letters"``), arrays as :func:`precomp.sweep.tradeoff_curves` makes them:
+    ``a_max``, ``time_s``, ``l2_um`` of the optimized runs and ``base_time_s``, ``base_l2_um`` of the
+    non-optimized (constant-speed baseline) runs. Top panel: both curves per group (log-log); bottom panel: the
+    optimized trajectory's time over a_max.
+    """
+    plt = _pyplot()
+    fig, (ax_l2, ax_t) = plt.subplots(2, 1, figsize=(7, 8), gridspec_kw={"height_ratios": [1.4, 1]})
+    try:
+        colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+        for i, (name, c) in enumerate(curves.items()):
+            color = colors[i % len(colors)]
+            if len(c["base_time_s"]):
+                ax_l2.plot(
+                    c["base_time_s"],
+                    c["base_l2_um"],
+                    "s--",
+                    ms=4,
+                    color=color,
+                    mfc="none",
+                    lw=1,
+                    label=f"{name}: non-optimized",
+                )
+            if len(c["time_s"]):
+                ax_l2.plot(c["time_s"], c["l2_um"], "o-", ms=4, color=color, lw=1.2, label=f"{name}: optimized")
+                ax_t.plot(c["a_max"], c["time_s"], "o-", ms=4, color=color, lw=1.2, label=name)
+        ax_l2.set(
+            xscale="log",
+            yscale="log",
+            xlabel="time (s)",
+            ylabel="L2 deviation (µm)",
+            title=title or "precision/time trade-off",
+        )
+        ax_l2.grid(True, which="both", lw=0.3)
+        ax_l2.legend(loc="best", fontsize="small")
+        ax_t.set(yscale="log", xlabel="a_max (m/s²)", ylabel="time (s)")
+        ax_t.grid(True, which="both", lw=0.3)
+        ax_t.legend(loc="best", fontsize="small")
+        fig.tight_layout()
+        save_figure(fig, path)
+    finally:
+        plt.close(fig)

@@ -24,7 +24,8 @@ GROUPS = (
     "precomp.cli.machine",  # run
     "precomp.cli.data",  # import, collect
     "precomp.cli.ident",  # identify, train, validate-models
-    "precomp.cli.optimize",  # optimize, sweep
+    "precomp.cli.optimize",  # optimize
+    "precomp.cli.sweep",  # sweep
     "precomp.cli.feedforward",  # feedforward ...
 )
 
