@@ -135,3 +135,14 @@ def test_uncertainty_cover() -> None:
     cover = R.cover_uncertainty(f, lm, base)
     assert np.all(np.abs(cover(2j * np.pi * f)) >= lm)
     assert cover.order == 4 and cover.m == 15.0
+
+
+def test_uncertainty_cover_raises_the_high_asymptote_only_when_needed() -> None:
+    f = np.logspace(0, np.log10(400), 40)
+    lm = 0.1 * (f / 20.0) ** 2  # a relative error that rises above the paper's M = 15 near 400 Hz
+    assert lm.max() > 15.0
+    base = R.UncertaintyWeight(4, 2 * np.pi * 130, 15.0, 0.11)
+    with pytest.raises(PrecompError):
+        R.cover_uncertainty(f, lm, base)
+    cover = R.cover_uncertainty(f, lm, base, high_candidates=(20.0, 50.0, 100.0))
+    assert cover.m > 15.0 and np.all(np.abs(cover(2j * np.pi * f)) >= lm)

@@ -1,41 +1,69 @@
-"""``precomp feedforward design|compare``: the robust inversion-based feedforward (thin shells over the API)."""
+"""``precomp feedforward identify|design|run``: the robust inversion-based feedforward (thin shells over the API)."""
 
 from __future__ import annotations
 
 import argparse
+
+DEFAULT_MODEL = "models/feedforward/hybrid.json"
+DEFAULT_DESIGN = "models/feedforward/design.json"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this group's commands to the ``precomp`` parser."""
     p = sub.add_parser("feedforward", help="robust inversion-based feedforward for the feed-drive axis")
     fsub = p.add_subparsers(dest="ff_command", metavar="STEP")
+    i = fsub.add_parser("identify", help="sweeps -> LRM -> G_m fit; constant-velocity runs -> GP of Phi_NL")
+    i.add_argument("--preset", default="ball_screw_feed_drive", help="feed-drive preset name or TOML path")
+    i.add_argument("--seed", type=int, default=0)
+    i.add_argument("--out", default=DEFAULT_MODEL, help="hybrid model file (reused if it matches)")
+    i.set_defaults(func=_identify)
     d = fsub.add_parser("design", help="structured mu-synthesis of the feedforward gains (writes a JSON design)")
-    d.add_argument("--omega0-rad-s", type=float, default=472.8, help="velocity-loop PT2 omega_0 (rad/s)")
-    d.add_argument("--damping", type=float, default=0.28, help="velocity-loop PT2 damping D_0")
-    d.add_argument("--kpos-per-s", type=float, default=62.83, help="P position gain (1/s)")
-    d.add_argument("--out", default="models/feedforward_design.json", help="design file (reused if it matches)")
+    d.add_argument("--model", default=DEFAULT_MODEL, help="hybrid model from 'identify' (its G_m is the nominal)")
+    d.add_argument("--preset", default="ball_screw_feed_drive", help="feed-drive preset (for the P gain)")
+    d.add_argument("--out", default=DEFAULT_DESIGN, help="design file (reused if it matches)")
     d.set_defaults(func=_design)
-    c = fsub.add_parser("compare", help="baseline / exact / robust feedforward on the S-curve (no GP part)")
-    c.add_argument("--design", default="models/feedforward_design.json", help="design file from 'design'")
-    c.add_argument("--seed", type=int, default=0)
-    c.set_defaults(func=_compare)
+    r = fsub.add_parser("run", help="baseline / exact / robust feedforward on the S-curve (Table IV)")
+    r.add_argument("--model", default=DEFAULT_MODEL, help="hybrid model from 'identify'")
+    r.add_argument("--design", default=DEFAULT_DESIGN, help="design file from 'design'")
+    r.add_argument("--preset", default="ball_screw_feed_drive", help="feed-drive preset name or TOML path")
+    r.add_argument("--velocity-mm-s", type=float, default=None, help="a constant-velocity run instead (Table III)")
+    r.add_argument("--seed", type=int, default=0)
+    r.set_defaults(func=_run)
+
+
+def _identify(args: argparse.Namespace) -> int:
+    from precomp.cli._common import print_json
+    from precomp.feedforward import pipeline
+    from precomp.machine.feed_drive import FeedDrive
+
+    model = pipeline.identify(FeedDrive(args.preset), args.seed, args.out)
+    vl = model.velocity_loop
+    print_json({"model": args.out, "omega0_rad_s": vl.omega0, "damping": vl.damping, "n_gp": int(model.gp.X.shape[0])})
+    return 0
 
 
 def _design(args: argparse.Namespace) -> int:
     from precomp.cli._common import print_json
-    from precomp.feedforward import pipeline, robust
+    from precomp.feedforward import pipeline
+    from precomp.feedforward.hybrid import HybridModel
+    from precomp.machine.feed_drive import FeedDrive
 
-    loop = robust.FeedDriveLoop(args.omega0_rad_s, args.damping, args.kpos_per_s)
+    loop = pipeline.loop_of(HybridModel.load(args.model), FeedDrive(args.preset))
     result = pipeline.design(loop, args.out, progress=True)
-    print_json({"design": args.out, "mu_peak": result.mu_peak, **result.to_dict()["fc_hz"]})
+    print_json({"design": args.out, "mu_peak": result.mu_peak, "fc_hz": result.to_dict()["fc_hz"]})
     return 0
 
 
-def _compare(args: argparse.Namespace) -> int:
+def _run(args: argparse.Namespace) -> int:
     from precomp.cli._common import print_json
     from precomp.feedforward import pipeline, robust
+    from precomp.feedforward.hybrid import HybridModel
     from precomp.machine.feed_drive import FeedDrive
 
-    result = robust.Design.load(args.design)
-    print_json(pipeline.compare_scurve(FeedDrive(), result, seed=args.seed))
+    machine, model, result = FeedDrive(args.preset), HybridModel.load(args.model), robust.Design.load(args.design)
+    if args.velocity_mm_s is None:
+        print_json(pipeline.compare_scurve(machine, model, result, seed=args.seed))
+    else:
+        v = args.velocity_mm_s * 1e-3
+        print_json(pipeline.compare_constant_velocity(machine, model, result, v, seed=args.seed))
     return 0

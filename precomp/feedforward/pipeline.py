@@ -1,19 +1,113 @@
-"""Design → run for the robust inversion-based feedforward, one call each (identification: part A's modules).
+"""Identify → design → run for the robust inversion-based feedforward (the second paper), one call each.
 
-``design`` synthesises (or loads a cached) :class:`~precomp.feedforward.robust.Design`; ``compare_scurve`` runs the
-baseline, exact and robust feedforward on the §V-D S-curve and returns mae/max in µm.
+- :func:`identify`: the §V-B identification on the feed drive (sweeps → LRM → G_m fit; constant-velocity
+  runs → GP of Φ_NL), cached as JSON (reused while the machine preset, the seed and the hybrid settings match);
+- :func:`design`: the structured μ-synthesis of §IV (:func:`precomp.feedforward.robust.synthesize`), cached as
+  JSON (reused while the nominal loop and the weights match);
+- :func:`feedforward_signal` / :func:`run`: the baseline (the drive's own velocity + acceleration feedforward),
+  the exact inverse (eq. 9–12, with the GP disturbance feedforward) and the robust modified inverse (eq. 17,
+  tracking lag left out, disturbance part filtered forward-backward, §V-C) on a reference;
+- :func:`compare_scurve`, :func:`compare_constant_velocity`: the paper's Table IV and Table III experiments.
+
+Units: m, s, m/s inside; the metrics are returned in µm (``*_um``) and mm/s (``std_u_mm_s``).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import math
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from precomp.errors import PrecompError
 from precomp.feedforward import inverse as inv
 from precomp.feedforward import robust
-from precomp.feedforward.scurve import scurve
+from precomp.feedforward.frf import FRF, hybrid_config
+from precomp.feedforward.scurve import SCurve, scurve
+from precomp.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from precomp.feedforward.hybrid import HybridModel
+    from precomp.machine.feed_drive import FeedDrive, FeedDriveRun
+
+#: the three feedforward variants of §V-C
+KINDS = ("baseline", "exact", "robust")
+
+
+# --------------------------------------------------------------------------- identification
+
+
+def _identification_key(machine: FeedDrive, seed: int) -> str:
+    """What an identification depends on: the machine preset, the seed and the hybrid settings."""
+    text = json.dumps({"preset": machine.preset_hash, "seed": int(seed), "hybrid": hybrid_config()}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def identify(
+    machine: FeedDrive, seed: int = 0, path: str | Path | None = None, optimize_gp: bool = False
+) -> HybridModel:
+    """The hybrid model of ``machine`` (§V-B); reuses ``path`` if it was identified on the same problem.
+
+    The model's ``meta`` keeps the per-start FRFs (``frf``: f_hz and the complex estimates) so that the design
+    can bound the relative model error l_m of eq. (14) without new measurements.
+    """
+    from precomp.feedforward.hybrid import HybridModel
+    from precomp.feedforward.hybrid import identify as identify_hybrid
+
+    key = _identification_key(machine, seed) + ("-ml" if optimize_gp else "")
+    if path is not None and Path(path).is_file():
+        cached = HybridModel.load(path)
+        if cached.meta.get("key") == key:
+            return cached
+    model, frfs = identify_hybrid(machine, seed, optimize_gp=optimize_gp)
+    model.meta.update(
+        {
+            "key": key,
+            "frf": {
+                "f_hz": frfs[0].f_hz.tolist(),
+                "re": [e.g.real.tolist() for e in frfs],
+                "im": [e.g.imag.tolist() for e in frfs],
+                "start_m": [e.meta.get("start_m") for e in frfs],
+            },
+        }
+    )
+    if path is not None:
+        model.save(path)
+    return model
+
+
+def measured_frfs(model: HybridModel) -> list[FRF]:
+    """The per-start FRFs kept in the model's meta by :func:`identify`."""
+    d = model.meta.get("frf")
+    if not d:
+        raise PrecompError("the hybrid model carries no FRFs (identify it with precomp.feedforward.pipeline)")
+    f = np.asarray(d["f_hz"])
+    pairs = zip(d["re"], d["im"], strict=True)
+    return [FRF(f, np.asarray(re) + 1j * np.asarray(im), np.zeros(f.size)) for re, im in pairs]
+
+
+def relative_model_error(model: HybridModel, omega0: float, damping: float, f_max_hz: float = 400.0) -> FRF:
+    """l_m(ω) of eq. (14): the largest |G_meas/G_m − 1| over the measured FRFs for a PT2 (ω0 rad/s, D0)."""
+    frfs = measured_frfs(model)
+    f = frfs[0].f_hz
+    keep = f <= f_max_hz
+    g_model = robust.pt2(2j * math.pi * f[keep], omega0, damping)
+    lm = np.max([np.abs(e.g[keep] / g_model - 1) for e in frfs], axis=0)
+    return FRF(f[keep], lm.astype(complex), np.zeros(int(keep.sum())))
+
+
+# --------------------------------------------------------------------------- design
+
+
+def loop_of(model: HybridModel, machine: FeedDrive, omega0_factor: float = 1.0, damping_factor: float = 1.0):
+    """The nominal loop of the design: the identified G_m (optionally scaled) and the machine's P gain."""
+    vl = model.velocity_loop
+    kpos = float(machine.preset["controller"]["position_gain_per_s"])
+    return robust.FeedDriveLoop(vl.omega0 * omega0_factor, vl.damping * damping_factor, kpos)
 
 
 def design(
@@ -21,43 +115,356 @@ def design(
     path: str | Path | None = None,
     config: dict[str, Any] | None = None,
     progress: bool = False,
+    weights: robust.Weights | None = None,
+    synthesis: dict[str, Any] | None = None,
 ) -> robust.Design:
-    """The robust design for ``loop`` with the configured weights; reuses ``path`` if it holds the same problem."""
+    """The robust design for ``loop``; reuses ``path`` if it holds the same problem (loop and weights).
+
+    ``weights`` default to the configured ones (``feedforward.toml``), ``synthesis`` to its ``[synthesis]``.
+    """
     cfg = config if config is not None else robust.load_config()
-    weights = robust.Weights.from_config(cfg["weights"])
+    weights = weights if weights is not None else robust.Weights.from_config(cfg["weights"])
     if path is not None and Path(path).is_file():
         cached = robust.Design.load(path)
         if cached.loop == loop and cached.weights == weights:
             return cached
-    result = robust.synthesize(loop, weights, cfg["synthesis"], progress=progress)
+    result = robust.synthesize(loop, weights, synthesis if synthesis is not None else cfg["synthesis"], progress)
     if path is not None:
         result.save(path)
     return result
 
 
+def covering_weights(model: HybridModel, loop: robust.FeedDriveLoop, config: dict[str, Any]) -> robust.Weights:
+    """The configured weights with W re-fitted to cover l_m of ``loop``'s PT2 against the measured FRFs.
+
+    Used when the nominal model is deliberately wrong (the ±20 % study of §V-E: "the uncertainty weight W
+    must be chosen appropriately to adapt the uncertainty set to the deliberately varied model parameters").
+    """
+    wcfg = config["weights"]
+    weights = robust.Weights.from_config(wcfg)
+    unc = wcfg["uncertainty"]
+    lm = relative_model_error(model, loop.omega0, loop.damping, float(unc["fit_f_max_hz"]))
+    highs = tuple(float(v) for v in unc.get("high_candidates", ()))
+    w = robust.cover_uncertainty(lm.f_hz, lm.g.real, weights.w, float(unc["cover_margin"]), highs)
+    return robust.with_uncertainty(weights, w)
+
+
+# --------------------------------------------------------------------------- running
+
+
+class BoxDisturbance:
+    """The GP's real-time box approximation (§V-A) with the derivative interface the inverse needs."""
+
+    def __init__(self, model: HybridModel) -> None:
+        self.box = model.box
+
+    def derivatives(self, Xq: np.ndarray, orders: tuple[tuple[int, int], ...]) -> np.ndarray:
+        """Φ, Φ_x, Φ_xx, Φ_xxx (the box's first four columns) for ``orders`` == :data:`inverse.ORDERS`."""
+        if tuple(orders) != inv.ORDERS:
+            raise PrecompError(f"box disturbance: only the orders {inv.ORDERS} are available")
+        return self.box.evaluate_many(Xq)[:, :4]
+
+
+@dataclass
+class Reference:
+    """A reference on the controller grid with its exact derivatives (x, ẋ, ẍ, x⃛) and the move's window."""
+
+    trajectory: Trajectory
+    derivatives: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    move: SCurve
+    move_start_s: float
+
+    @classmethod
+    def from_scurve(cls, move: SCurve, rate_hz: float, dwell_s: float) -> Reference:
+        """``move`` sampled at ``rate_hz`` with ``dwell_s`` of rest before and after."""
+        traj = move.trajectory(rate_hz, dwell_s)
+        return cls(traj, move.sample(traj.t - dwell_s), move, dwell_s)
+
+
+def feedforward_signal(
+    kind: str,
+    ref: Reference,
+    model: HybridModel | None,
+    result: robust.Design | None,
+    config: dict[str, Any] | None = None,
+    disturbance: inv.DisturbanceModel | None = None,
+    exact: robust.InverseGains | None = None,
+) -> np.ndarray | None:
+    """The external velocity feedforward (m/s) of ``kind`` on the reference's grid (None: the baseline).
+
+    ``exact``: the gains of the exact inverse (default: the model's identified G_m); ``disturbance``: the
+    Φ_NL model (default: the model's GP box approximation, the real-time path); no model, no disturbance part.
+    """
+    cfg = config if config is not None else robust.load_config()
+    impl = cfg["implementation"]
+    if kind == "baseline":
+        return None
+    if disturbance is None and model is not None:
+        disturbance = BoxDisturbance(model) if impl.get("disturbance_box", True) else model.gp
+    if kind == "exact":
+        if exact is None:
+            if model is None:
+                raise PrecompError("exact inverse: needs the hybrid model (or explicit gains)")
+            exact = inv.exact_gains(model.velocity_loop.omega0, model.velocity_loop.damping)
+        return inv.feedforward(ref.trajectory, exact, exact, disturbance, ref.derivatives)
+    if kind == "robust":
+        if result is None:
+            raise PrecompError("robust inverse: needs a design")
+        return inv.feedforward(
+            ref.trajectory, result.track, result.dist, disturbance, ref.derivatives,
+            bool(impl["tracking_lag"]), bool(impl["disturbance_forward_backward"]),
+        )  # fmt: skip
+    raise PrecompError(f"unknown feedforward {kind!r} (one of {', '.join(KINDS)})")
+
+
+def run(machine: FeedDrive, ref: Reference, u_ff: np.ndarray | None, seed: int = 0) -> FeedDriveRun:
+    """Run ``ref`` on ``machine`` with the external feedforward ``u_ff`` (None: the industrial one)."""
+    return machine.simulate(ref.trajectory, seed, velocity_feedforward=u_ff)
+
+
+def errors_um(rec: FeedDriveRun, window: np.ndarray) -> dict[str, float]:
+    """mae and max of the measured tracking error x_d − x_l (µm) and std(u) (mm/s) over ``window``."""
+    e = (rec.load_position[window] - rec.setpoint[window]) * 1e6
+    return {
+        "mae_um": float(np.mean(np.abs(e))),
+        "max_um": float(np.max(np.abs(e))),
+        "std_u_mm_s": float(np.std(rec.velocity_command[window]) * 1e3),
+    }
+
+
+def detrended_mae_um(rec: FeedDriveRun, window: np.ndarray, cutoff_hz: float = 5.0) -> float:
+    """mae (µm) of the tracking error high-passed at ``cutoff_hz`` (zero phase), the paper's "vibration level"."""
+    from scipy.signal import butter, sosfiltfilt
+
+    e = rec.load_position - rec.setpoint
+    sos = butter(2, cutoff_hz, "highpass", fs=rec.rate_hz, output="sos")
+    return float(np.mean(np.abs(sosfiltfilt(sos, e)[window])) * 1e6)
+
+
+def scurve_reference(config: dict[str, Any] | None = None) -> Reference:
+    """The §V-D S-curve over the axis (``[reference]`` of ``feedforward.toml``)."""
+    rc = (config if config is not None else robust.load_config())["reference"]
+    move = scurve(rc["start_m"], rc["end_m"], rc["v_max_m_s"], rc["a_max_m_s2"], rc["j_max_m_s3"])
+    return Reference.from_scurve(move, rc["rate_hz"], rc["dwell_s"])
+
+
+def transient_window(ref: Reference, settle_s: float) -> np.ndarray:
+    """Samples from the move's start to ``settle_s`` after its end (the S-curve's transient metrics)."""
+    t = ref.trajectory.t - ref.trajectory.t0_s - ref.move_start_s
+    return (t >= 0.0) & (t <= ref.move.duration_s + settle_s)
+
+
 def compare_scurve(
-    machine: Any,
+    machine: FeedDrive,
+    model: HybridModel | None,
     result: robust.Design,
-    model: inv.DisturbanceModel | None = None,
     seed: int = 0,
     config: dict[str, Any] | None = None,
+    kinds: tuple[str, ...] = KINDS,
+    **signal_options: Any,
 ) -> dict[str, dict[str, float]]:
-    """Baseline, exact and robust feedforward on the configured S-curve: {"baseline"|"exact"|"robust": mae/max µm}."""
+    """Table IV: each kind on the S-curve, {kind: {mae_um, max_um, std_u_mm_s}} over the transient window."""
     cfg = config if config is not None else robust.load_config()
-    rc, impl = cfg["reference"], cfg["implementation"]
-    move = scurve(rc["start_m"], rc["end_m"], rc["v_max_m_s"], rc["a_max_m_s2"], rc["j_max_m_s3"])
-    ref = move.trajectory(rc["rate_hz"], rc["dwell_s"])
-    der = move.sample(ref.t - rc["dwell_s"])
-    exact = inv.exact_gains(result.loop.omega0, result.loop.damping)
-    signals = {
-        "baseline": None,
-        "exact": inv.feedforward(ref, exact, exact, model, der),
-        "robust": inv.feedforward(
-            ref, result.track, result.dist, model, der, impl["tracking_lag"], impl["disturbance_forward_backward"]
-        ),
-    }
+    ref = scurve_reference(cfg)
+    window = transient_window(ref, float(cfg["reference"]["transient_settle_s"]))
     out = {}
-    for name, u in signals.items():
-        e = (machine.run(ref, seed=seed, velocity_feedforward=u).measured[:, 0] - ref.r[:, 0]) * 1e6
-        out[name] = {"mae_um": float(np.mean(np.abs(e))), "max_um": float(np.max(np.abs(e)))}
+    for kind in kinds:
+        u = feedforward_signal(kind, ref, model, result, cfg, **signal_options)
+        out[kind] = errors_um(run(machine, ref, u, seed), window)
+    return out
+
+
+def constant_velocity_reference(velocity_m_s: float, config: dict[str, Any] | None = None) -> Reference:
+    """A jerk-limited move over the axis at ``velocity_m_s`` (Table III), with the S-curve's a and j limits."""
+    rc = (config if config is not None else robust.load_config())["reference"]
+    move = scurve(rc["start_m"], rc["end_m"], velocity_m_s, rc["a_max_m_s2"], rc["j_max_m_s3"])
+    return Reference.from_scurve(move, rc["rate_hz"], rc["dwell_s"])
+
+
+def constant_velocity_window(ref: Reference, config: dict[str, Any]) -> np.ndarray:
+    """The samples whose setpoint lies in ``[reference] constant_velocity_window_m`` during the cruise."""
+    lo, hi = config["reference"]["constant_velocity_window_m"]
+    x, v = ref.derivatives[0], ref.derivatives[1]
+    sel = (x >= lo) & (x <= hi) & (np.abs(np.abs(v) - ref.move.peak_velocity_m_s) < 1e-9)
+    if not sel.any():
+        raise PrecompError(f"constant velocity {ref.move.v_max} m/s is not reached inside [{lo}, {hi}] m")
+    return sel
+
+
+def compare_constant_velocity(
+    machine: FeedDrive,
+    model: HybridModel | None,
+    result: robust.Design,
+    velocity_m_s: float,
+    seed: int = 0,
+    config: dict[str, Any] | None = None,
+    kinds: tuple[str, ...] = KINDS,
+    **signal_options: Any,
+) -> dict[str, dict[str, float]]:
+    """Table III at one velocity: {kind: {mae_um, max_um, std_u_mm_s, detrended_mae_um}} over the cruise."""
+    cfg = config if config is not None else robust.load_config()
+    ref = constant_velocity_reference(velocity_m_s, cfg)
+    window = constant_velocity_window(ref, cfg)
+    out = {}
+    for kind in kinds:
+        u = feedforward_signal(kind, ref, model, result, cfg, **signal_options)
+        rec = run(machine, ref, u, seed)
+        out[kind] = {**errors_um(rec, window), "detrended_mae_um": detrended_mae_um(rec, window)}
+    return out
+
+
+# --------------------------------------------------------------------------- the paper's tables
+
+
+def _gains(g: robust.InverseGains) -> dict[str, float | None]:
+    return {"omega0_rad_s": g.omega0, "damping": g.damping, "fc_hz": g.fc_hz}
+
+
+def _reduction_pct(value: float, against: float) -> float:
+    """How much smaller ``value`` is than ``against``, in % (negative: larger)."""
+    return float(100.0 * (1.0 - value / against)) if against > 0 else float("nan")
+
+
+def with_length_scale(model: HybridModel, position_length_scale_m: float) -> HybridModel:
+    """The same hybrid model with the GP refitted on its data with another position length scale (§V-E)."""
+    from precomp.feedforward.gp import Hyperparameters, PhiGP
+    from precomp.feedforward.hybrid import HybridModel
+
+    d = model.gp.to_dict()
+    h = model.gp.hyper
+    gp = PhiGP(Hyperparameters(h.signal_std_m, h.noise_std_m, (position_length_scale_m, h.length_scales[1])))
+    gp.fit(np.asarray(d["X"]), np.asarray(d["y"]))
+    return HybridModel(model.velocity_loop, gp, model.box.half_widths)
+
+
+def reproduce(
+    machine: FeedDrive,
+    cache_dir: str | Path,
+    seed: int = 0,
+    config: dict[str, Any] | None = None,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """The paper's Tables II–IV and the §V-E robustness study on ``machine`` (designs cached in ``cache_dir``).
+
+    Returns ``{"mu_peak", "design", "identified", "transient", "constant_velocity", "robustness"}``; the
+    transient and constant-velocity entries are {kind: metrics} as in :func:`compare_scurve` and
+    :func:`compare_constant_velocity`.
+    """
+    cfg = config if config is not None else robust.load_config()
+    cache = Path(cache_dir)
+    cache.mkdir(parents=True, exist_ok=True)
+    model = identify(machine, seed, cache / "hybrid.json")
+    loop = loop_of(model, machine)
+    nominal = design(loop, cache / "design.json", cfg, progress)
+    out: dict[str, Any] = {
+        "mu_peak": nominal.mu_peak,
+        "identified": {"omega0_rad_s": loop.omega0, "damping": loop.damping, "n_gp_points": int(model.gp.X.shape[0])},
+        "design": {"track": _gains(nominal.track), "dist": _gains(nominal.dist), "mu_peak_hz": nominal.mu_peak_hz},
+    }
+    transient = compare_scurve(machine, model, nominal, seed, cfg)
+    base = transient["baseline"]["mae_um"]
+    transient_pct = {
+        "robust_vs_baseline_pct": _reduction_pct(transient["robust"]["mae_um"], base),
+        "robust_vs_exact_pct": _reduction_pct(transient["robust"]["mae_um"], transient["exact"]["mae_um"]),
+        "exact_vs_baseline_pct": _reduction_pct(transient["exact"]["mae_um"], base),
+    }
+    out["transient"] = {**transient, **transient_pct}
+    out["constant_velocity"] = {
+        f"{v * 1e3:g}_mm_s": compare_constant_velocity(machine, model, nominal, v, seed, cfg)
+        for v in cfg["reference"]["constant_velocities_m_s"]
+    }
+    out["diagnostics"] = _diagnostics(machine, model, nominal, seed, cfg)
+    out["robustness"] = _robustness(machine, model, nominal, base, cache, seed, cfg, progress)
+    return out
+
+
+def paper_design(nominal: robust.Design, config: dict[str, Any]) -> robust.Design:
+    """``nominal`` with the paper's Table II gains (``[diagnostics]``) in place of the synthesised ones."""
+    from dataclasses import replace
+
+    dg = config["diagnostics"]
+    track, dist = (
+        robust.InverseGains(w, d, 1 / (2 * math.pi * fc)) for w, d, fc in (dg["paper_track"], dg["paper_dist"])
+    )
+    return replace(nominal, track=track, dist=dist)
+
+
+def _delayed(u: np.ndarray | None, samples: int) -> np.ndarray | None:
+    if u is None or samples <= 0:
+        return u
+    return np.concatenate([np.full(samples, u[0]), u[:-samples]])
+
+
+def _diagnostics(
+    machine: FeedDrive, model: HybridModel, nominal: robust.Design, seed: int, cfg: dict[str, Any]
+) -> dict[str, Any]:
+    """S-curve rows that explain the comparison: the paper's gains, and an unmodelled feedforward delay."""
+    ref = scurve_reference(cfg)
+    window = transient_window(ref, float(cfg["reference"]["transient_settle_s"]))
+    paper = paper_design(nominal, cfg)
+    k = int(cfg["diagnostics"]["unmodelled_delay_samples"])
+    out: dict[str, Any] = {"paper_gains": {}, f"unmodelled_delay_{k}_samples": {}}
+    for name, des in (("robust", nominal), ("robust_paper_gains", paper)):
+        for kind in ("exact", "robust") if name == "robust" else ("robust",):
+            u = feedforward_signal(kind, ref, model, des, cfg)
+            label = kind if name == "robust" else name
+            out[f"unmodelled_delay_{k}_samples"][label] = errors_um(run(machine, ref, _delayed(u, k), seed), window)
+            if name != "robust":
+                out["paper_gains"][label] = errors_um(run(machine, ref, u, seed), window)
+    return out
+
+
+def _robustness(
+    machine: FeedDrive,
+    model: HybridModel,
+    nominal: robust.Design,
+    baseline_mae_um: float,
+    cache: Path,
+    seed: int,
+    cfg: dict[str, Any],
+    progress: bool,
+) -> dict[str, Any]:
+    """§V-E: GP under-/over-fit at constant velocity; ω0 and D0 ±20 % on the S-curve."""
+    rb = cfg["robustness"]
+    gp_rows = {}
+    v = float(rb["gp_velocity_m_s"])
+    for ls in rb["gp_length_scales_m"]:
+        wrong = with_length_scale(model, float(ls))
+        gp_rows[f"l1_{ls:g}"] = compare_constant_velocity(machine, wrong, nominal, v, seed, cfg)
+    model_rows = {}
+    synthesis = {**cfg["synthesis"], "time_budget_s": float(rb["time_budget_s"])}
+    worst = {"exact": 0.0, "robust": 0.0}
+    for name, (fw, fd) in _model_variants(rb["model_factors"]):
+        loop = loop_of(model, machine, fw, fd)
+        row: dict[str, Any] = {}
+        exact = robust.InverseGains(loop.omega0, loop.damping, 0.0)
+        row["exact"] = compare_scurve(machine, model, nominal, seed, cfg, ("exact",), exact=exact)["exact"]
+        try:
+            weights = covering_weights(model, loop, cfg)
+            redesign = design(loop, cache / f"design_{name}.json", cfg, progress, weights, synthesis)
+            row["robust"] = compare_scurve(machine, model, redesign, seed, cfg, ("robust",))["robust"]
+            row["mu_peak"] = redesign.mu_peak
+        except PrecompError as exc:  # no weight of eq. (26) covers this model's error
+            row["robust"] = None
+            row["error"] = str(exc)
+        for kind in ("exact", "robust"):
+            if row[kind] is not None:
+                worst[kind] = max(worst[kind], row[kind]["mae_um"])
+        model_rows[name] = row
+    return {
+        "gp": gp_rows,
+        "model": model_rows,
+        "worst_exact_mae_um": worst["exact"],
+        "worst_robust_mae_um": worst["robust"],
+        "worst_exact_vs_baseline_pct": _reduction_pct(worst["exact"], baseline_mae_um),
+        "worst_robust_vs_baseline_pct": _reduction_pct(worst["robust"], baseline_mae_um),
+    }
+
+
+def _model_variants(factors: list[float]) -> list[tuple[str, tuple[float, float]]]:
+    """("omega0_x0.8", (0.8, 1.0)), ... for ω0 and D0 each scaled by every factor."""
+    out = []
+    for f in factors:
+        out.append((f"omega0_x{f:g}", (float(f), 1.0)))
+        out.append((f"damping_x{f:g}", (1.0, float(f))))
     return out

@@ -456,24 +456,32 @@ def with_uncertainty(weights: Weights, w: UncertaintyWeight) -> Weights:
 
 
 def cover_uncertainty(
-    f_hz: np.ndarray, relative_error: np.ndarray, base: UncertaintyWeight, margin: float = 1.05
+    f_hz: np.ndarray,
+    relative_error: np.ndarray,
+    base: UncertaintyWeight,
+    margin: float = 1.05,
+    high_candidates: tuple[float, ...] = (),
 ) -> UncertaintyWeight:
     """The smallest weight of eq. (26) (same order and high-frequency gain as ``base``) with |W| ≥ l_m.
+
+    If none covers, the high-frequency asymptote M is raised through ``high_candidates`` (in order).
 
     ``relative_error`` is l_m(ω) of eq. (14) on ``f_hz``; the crossover ω_B and the low-frequency level A
     are searched on a grid, keeping the cover with the least mean log-magnitude.
     """
     s = 2j * np.pi * np.asarray(f_hz, dtype=float)
     need = margin * np.asarray(relative_error, dtype=float)
-    best: tuple[float, UncertaintyWeight] | None = None
-    for a in np.geomspace(1e-3, 0.9, 60):
-        for wb in np.geomspace(2 * np.pi * 1.0, 2 * np.pi * 2000.0, 120):
-            cand = UncertaintyWeight(base.order, float(wb), base.m, float(a))
-            mag = np.abs(cand(s))
-            if np.all(mag >= need):
-                score = float(np.mean(np.log(mag)))
-                if best is None or score < best[0]:
-                    best = (score, cand)
-    if best is None:
-        raise PrecompError("no uncertainty weight of eq. (26) covers the relative model error; raise its M")
-    return best[1]
+    # the high-frequency asymptote M of ``base`` first; raised only where a wrong model's error exceeds it
+    for m in sorted({float(base.m), *(float(v) for v in high_candidates if v > base.m)}):
+        best: tuple[float, UncertaintyWeight] | None = None
+        for a in np.geomspace(1e-3, 0.9, 60):
+            for wb in np.geomspace(2 * np.pi * 1.0, 2 * np.pi * 2000.0, 120):
+                cand = UncertaintyWeight(base.order, float(wb), m, float(a))
+                mag = np.abs(cand(s))
+                if np.all(mag >= need):
+                    score = float(np.mean(np.log(mag)))
+                    if best is None or score < best[0]:
+                        best = (score, cand)
+        if best is not None:
+            return best[1]
+    raise PrecompError("no uncertainty weight of eq. (26) covers the relative model error; raise its M")

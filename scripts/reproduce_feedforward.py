@@ -1,0 +1,108 @@
+"""Reproduce the second paper's Tables II–IV and the §V-E robustness study on the simulated feed drive.
+
+    python scripts/reproduce_feedforward.py [--json] [--cache DIR] [--seed N] [--preset NAME]
+
+Identifies the hybrid model (sweeps → LRM → G_m; constant-velocity runs → GP), synthesises the robust
+feedforward (structured μ), and runs baseline / exact inverse / robust inverse: Table II (gains), Table III
+(constant velocity 150 and 175 mm/s: mae, max, std(u)), Table IV (S-curve transient: mae, max) and the
+robustness study (GP length scale 0.005 under-fit / 0.0006 over-fit at 175 mm/s; ω0 and D0 each ±20 % on the
+S-curve, the robust design re-synthesised for each wrong model). Model and designs are cached in ``--cache``
+(default ``models/feedforward``): the first run takes several minutes (the μ-syntheses), later runs seconds.
+``--json`` prints one object ``{"mu_peak", "transient": {"baseline"|"exact"|"robust": {"mae_um", "max_um", …},
+…}, "constant_velocity": {…}, "robustness": {"worst_robust_vs_baseline_pct", …}, …}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+PAPER_III = {  # mae um, max um, std(u) mm/s
+    "150_mm_s": {"baseline": (2.79, 7.01, 0.07), "exact": (1.06, 4.47, 0.17), "robust": (1.03, 4.24, 0.09)},
+    "175_mm_s": {"baseline": (3.11, 8.28, 0.08), "exact": (1.12, 4.08, 0.19), "robust": (1.22, 3.89, 0.10)},
+}
+PAPER_IV = {"baseline": (17.01, 90.71), "exact": (8.02, 52.39), "robust": (2.96, 16.24)}
+
+
+def _table(result: dict) -> str:
+    d = result["design"]
+    ident = result["identified"]
+    tr_, di_ = d["track"], d["dist"]
+    lines = [
+        "Table II - feedforward gains (paper: exact 472.8 / 0.28; robust r 331.1 / 0.38 / 18.6 Hz, "
+        "d 472.3 / 0.37 / 50.4 Hz; peak mu 0.689)",
+        f"  exact inverse      w0 {ident['omega0_rad_s']:7.1f} rad/s  D0 {ident['damping']:.3f}",
+        f"  robust K_ff,r      w0 {tr_['omega0_rad_s']:7.1f} rad/s  D0 {tr_['damping']:.3f}  fc {tr_['fc_hz']:.1f} Hz",
+        f"  robust K_ff,d      w0 {di_['omega0_rad_s']:7.1f} rad/s  D0 {di_['damping']:.3f}  fc {di_['fc_hz']:.1f} Hz",
+        f"  peak mu {result['mu_peak']:.3f} at {d['mu_peak_hz']:.1f} Hz",
+        "",
+        "Table III - constant velocity (simulated | paper): mae um, max um, std(u) mm/s",
+    ]
+    for key, rows in result["constant_velocity"].items():
+        lines.append(f"  {key.replace('_', ' ')}")
+        for kind, m in rows.items():
+            p = PAPER_III.get(key, {}).get(kind, (float("nan"),) * 3)
+            lines.append(
+                f"    {kind:8s} {m['mae_um']:6.2f} {m['max_um']:6.2f} {m['std_u_mm_s']:6.3f}  |"
+                f" {p[0]:6.2f} {p[1]:6.2f} {p[2]:5.2f}   detrended mae {m['detrended_mae_um']:.2f}"
+            )
+    tr = result["transient"]
+    lines += ["", "Table IV - S-curve transient (simulated | paper): mae um, max um"]
+    for kind in ("baseline", "exact", "robust"):
+        m, p = tr[kind], PAPER_IV[kind]
+        lines.append(f"    {kind:8s} {m['mae_um']:6.2f} {m['max_um']:6.2f}  | {p[0]:6.2f} {p[1]:6.2f}")
+    lines.append(
+        f"  robust vs baseline {tr['robust_vs_baseline_pct']:.0f} % (paper 83 %), vs exact "
+        f"{tr['robust_vs_exact_pct']:.0f} % (paper 63 %); exact vs baseline "
+        f"{tr['exact_vs_baseline_pct']:.0f} % (paper 53 %)"
+    )
+    lines.append("Diagnostics on the S-curve (mae um, max um)")
+    for group, rows in result["diagnostics"].items():
+        for kind, m in rows.items():
+            lines.append(f"    {group:28s} {kind:20s} {m['mae_um']:6.2f} {m['max_um']:6.2f}")
+    rb = result["robustness"]
+    lines += ["", "Robustness - GP length scale at 175 mm/s: mae um, max um, detrended mae um, std(u) mm/s"]
+    for name, rows in rb["gp"].items():
+        for kind, m in rows.items():
+            lines.append(
+                f"    {name:10s} {kind:8s} {m['mae_um']:6.2f} {m['max_um']:6.2f} {m['detrended_mae_um']:6.2f}"
+                f" {m['std_u_mm_s']:6.3f}"
+            )
+    lines.append("Robustness - wrong analytical model on the S-curve: mae um, max um")
+    for name, row in rb["model"].items():
+        ex, ro = row["exact"], row["robust"]
+        ro_text = f"{ro['mae_um']:6.2f} {ro['max_um']:6.2f} (mu {row['mu_peak']:.2f})" if ro else row.get("error", "-")
+        lines.append(f"    {name:14s} exact {ex['mae_um']:6.2f} {ex['max_um']:6.2f}   robust {ro_text}")
+    lines.append(
+        f"  worst case vs baseline: exact {rb['worst_exact_vs_baseline_pct']:.0f} % (paper >= 35 %), "
+        f"robust {rb['worst_robust_vs_baseline_pct']:.0f} % (paper 58 %)"
+    )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--cache", default="models/feedforward", help="directory of the cached model and designs")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--preset", default="ball_screw_feed_drive", help="feed-drive preset name or TOML path")
+    args = ap.parse_args(argv)
+    from precomp.errors import PrecompError
+    from precomp.feedforward import pipeline
+    from precomp.machine.feed_drive import FeedDrive
+
+    try:
+        result = pipeline.reproduce(FeedDrive(args.preset), args.cache, args.seed, progress=not args.json)
+    except PrecompError as exc:
+        print(f"reproduce_feedforward: error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(result) if args.json else _table(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
