@@ -1,0 +1,854 @@
+"""Per-axis neural-network models of the closed loop (the paper's §3.2, eq. 4, Fig. 4).
+
+One MLP per axis maps the last ``history`` reference samples of that axis (400 Hz,
+500 ms) to the measured position at the next step.
+
+Indexing convention (eq. 4 with ``lag = 1``, the default):
+
+    gamma_i = f(r_{i-h}, ..., r_{i-1}),       i = 0 .. N-1,
+
+i.e. the window for output ``i`` ends ``lag`` samples before ``i`` and does *not* contain
+``r_i``; with ``lag = 0`` it is ``r_{i-h+1} .. r_i``. Samples before the start of a reference
+are the first sample (the machine rests there before it moves), so every sample of a run
+has an output, including ``i = 0``.
+
+Normalisation (``"relative"``, the default, position invariant): the network sees
+``(window - window[-1] - in_offset) / in_scale`` (per input) and predicts
+``(gamma_i - window[-1] - out_offset) / out_scale``; ``"absolute"`` standardises the plain
+positions instead. The normalisation lives inside the torch module, so :meth:`AxisModel.predict`
+and :meth:`AxisModel.jacobian` are in metres and include it.
+
+torch is imported only inside functions: ``import precomp.ident.ann`` stays cheap.
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+import math
+import os
+import sys
+import time
+import tomllib
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from precomp._files import atomic_write
+from precomp.errors import PrecompError
+
+if TYPE_CHECKING:
+    from precomp.logs import Run
+
+CONFIG_PATH = Path(__file__).with_name("ann.toml")
+FILE_FORMAT = "precomp.ann"
+FILE_VERSION = 1
+NORMALISATIONS = ("relative", "absolute")
+
+
+def load_defaults(path: str | os.PathLike = CONFIG_PATH) -> dict[str, Any]:
+    """The documented defaults from ``ann.toml`` as one flat dict (model and training keys)."""
+    with open(path, "rb") as fh:
+        cfg = tomllib.load(fh)
+    return {**cfg["model"], **cfg["training"]}
+
+
+# --------------------------------------------------------------------------- network
+
+
+_NET_CLASS: Any = None
+
+
+def _net_class() -> Any:
+    """The ``torch.nn.Module`` subclass, built on first use so that torch is imported lazily."""
+    global _NET_CLASS
+    if _NET_CLASS is not None:
+        return _NET_CLASS
+    import torch
+    from torch import nn
+
+    class _AxisNet(nn.Module):
+        """MLP with the normalisation as buffers: forward maps windows (B × h, m) to outputs (B, m)."""
+
+        def __init__(self, history: int, hidden: Sequence[int], slope: float, relative: bool) -> None:
+            super().__init__()
+            layers: list[nn.Module] = []
+            n_in = history
+            for n in hidden:
+                layers += [nn.Linear(n_in, n), nn.LeakyReLU(slope)]
+                n_in = n
+            layers.append(nn.Linear(n_in, 1))
+            self.mlp = nn.Sequential(*layers)
+            self.relative = relative
+            self.register_buffer("in_offset", torch.zeros(history))
+            self.register_buffer("in_scale", torch.ones(history))
+            self.register_buffer("out_offset", torch.zeros(()))
+            self.register_buffer("out_scale", torch.ones(()))
+
+        def normalise_inputs(self, windows: torch.Tensor) -> torch.Tensor:
+            """Network inputs from windows in m."""
+            if self.relative:
+                windows = windows - windows[:, -1:]
+            return (windows - self.in_offset) / self.in_scale
+
+        def forward(self, windows: torch.Tensor) -> torch.Tensor:
+            y = self.mlp(self.normalise_inputs(windows))[:, 0] * self.out_scale + self.out_offset
+            return y + windows[:, -1] if self.relative else y
+
+    _NET_CLASS = _AxisNet
+    return _NET_CLASS
+
+
+def AxisNet(  # noqa: N802 - a factory standing in for the lazily built class
+    history: int = 200,
+    hidden: Sequence[int] = (200, 200, 100, 100, 50, 25, 12, 6),
+    slope: float = 0.01,
+    relative: bool = True,
+) -> Any:
+    """The paper's per-axis MLP (Fig. 4): ``history`` inputs, LeakyReLU hidden layers, one output.
+
+    Returns a ``torch.nn.Module``; with the defaults it has 117 322 weights.
+    """
+    return _net_class()(history, tuple(int(n) for n in hidden), slope, relative)
+
+
+def n_weights(net: Any) -> int:
+    """Number of trainable parameters (weights and biases) of a module."""
+    return int(sum(p.numel() for p in net.parameters() if p.requires_grad))
+
+
+# --------------------------------------------------------------------------- data
+
+
+def axis_index(axis: str | int, axes: Sequence[str]) -> int:
+    """The column of ``axis`` (a name such as "x" or an index) among ``axes``."""
+    if isinstance(axis, int | np.integer):
+        if not 0 <= int(axis) < len(axes):
+            raise PrecompError(f"axis {axis} out of range for axes {', '.join(axes)}")
+        return int(axis)
+    if axis not in axes:
+        raise PrecompError(f"axis {axis!r} not in the data (axes: {', '.join(axes)})")
+    return list(axes).index(axis)
+
+
+def axis_series(run: Run, axis: str | int, rate_hz: float = 400.0) -> tuple[np.ndarray, np.ndarray]:
+    """Reference and measured position (m) of one axis of a run, resampled to ``rate_hz``.
+
+    A run recorded at an integer multiple k of ``rate_hz`` is subsampled (every k-th sample,
+    starting with the first); any other rate is refused.
+    """
+    j = axis_index(axis, run.reference.axes)
+    factor = run.reference.rate_hz / rate_hz
+    k = round(factor)
+    if k < 1 or abs(factor - k) > 1e-9 * max(1.0, factor):
+        raise PrecompError(
+            f"run sampled at {run.reference.rate_hz:g} Hz; the ANN needs {rate_hz:g} Hz or an integer multiple"
+        )
+    return run.reference.r[::k, j].copy(), run.measured[::k, j].copy()
+
+
+def padded(reference: np.ndarray, history: int, lag: int) -> np.ndarray:
+    """The reference with ``history - 1 + lag`` copies of its first sample in front (rest before the start)."""
+    r = np.asarray(reference, dtype=float).reshape(-1)
+    return np.concatenate([np.full(history - 1 + lag, r[0]), r])
+
+
+def windows(reference: np.ndarray, history: int = 200, lag: int = 1) -> np.ndarray:
+    """Read-only strided view (N × history, m): row i is the input window of output i.
+
+    Row i holds r_{i-lag-history+1} .. r_{i-lag}, with indices below 0 replaced by r_0.
+    """
+    rp = padded(reference, history, lag)
+    return np.lib.stride_tricks.sliding_window_view(rp, history)[: len(rp) - history + 1 - lag]
+
+
+def split_runs(n_runs: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of training and validation runs: whole runs, a seeded permutation, at least one of each."""
+    if n_runs < 2:
+        raise PrecompError(f"need at least 2 runs to hold out whole runs for validation, got {n_runs}")
+    if not 0.0 < val_fraction < 1.0:
+        raise PrecompError(f"validation fraction must be between 0 and 1, got {val_fraction}")
+    order = np.random.default_rng(seed).permutation(n_runs)
+    n_val = min(n_runs - 1, max(1, round(val_fraction * n_runs)))
+    return np.sort(order[n_val:]), np.sort(order[:n_val])
+
+
+class _Samples:
+    """All windows of several runs as one padded 1-D sequence plus window start indices (no copies of windows)."""
+
+    def __init__(self, series: Sequence[tuple[np.ndarray, np.ndarray]], history: int, lag: int) -> None:
+        seqs, starts, targets = [], [], []
+        offset = 0
+        for r, y in series:
+            rp = padded(r, history, lag)
+            seqs.append(rp)
+            starts.append(offset + np.arange(len(r)))
+            targets.append(np.asarray(y, dtype=float))
+            offset += len(rp)
+        self.seq = np.concatenate(seqs)
+        self.starts = np.concatenate(starts)
+        self.target = np.concatenate(targets)
+        self.history = history
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def window_view(self) -> np.ndarray:
+        """All windows of the sequence (a strided view; index it with ``starts``)."""
+        return np.lib.stride_tricks.sliding_window_view(self.seq, self.history)
+
+
+# --------------------------------------------------------------------------- estimator
+
+
+class AxisModel:
+    """One axis's ANN model, scikit-learn style: configure, ``fit(runs, axis)``, ``predict(reference)``.
+
+    Parameters default to ``ann.toml``. ``device`` is "auto" (CUDA when present, else CPU),
+    "cpu" or "cuda". ``threads`` sets torch's CPU threads while fitting (0 = leave as is).
+    ``max_time_s`` (0 = none) stops training after that wall time, keeping the best weights; the learning
+    rate then decays by the larger of the step and the time fraction (so results depend on timing:
+    determinism for a seed holds with ``max_time_s = 0``).
+    ``progress`` shows a tqdm bar on stderr with the train/validation RMS error in µm.
+    """
+
+    def __init__(
+        self,
+        hidden: Sequence[int] | None = None,
+        history: int | None = None,
+        lr: float | None = None,
+        epochs: int | None = None,
+        batch_size: int | None = None,
+        patience: int | None = None,
+        seed: int | None = None,
+        device: str = "auto",
+        *,
+        lag: int | None = None,
+        normalisation: str | None = None,
+        rate_hz: float | None = None,
+        leaky_slope: float | None = None,
+        lr_final_ratio: float | None = None,
+        warmup_fraction: float | None = None,
+        val_fraction: float | None = None,
+        threads: int | None = None,
+        max_time_s: float | None = None,
+        stats_samples: int | None = None,
+        progress: bool = True,
+    ) -> None:
+        d = load_defaults()
+        given = {
+            "hidden": hidden,
+            "history": history,
+            "lr": lr,
+            "epochs": epochs,
+            "batch_size": batch_size,
+            "patience": patience,
+            "seed": seed,
+            "lag": lag,
+            "normalisation": normalisation,
+            "rate_hz": rate_hz,
+            "leaky_slope": leaky_slope,
+            "lr_final_ratio": lr_final_ratio,
+            "warmup_fraction": warmup_fraction,
+            "val_fraction": val_fraction,
+            "threads": threads,
+            "max_time_s": max_time_s,
+            "stats_samples": stats_samples,
+        }
+        cfg = {k: (d[k] if v is None else v) for k, v in given.items()}
+        self.hidden = tuple(int(n) for n in cfg["hidden"])
+        self.history = int(cfg["history"])
+        self.lr = float(cfg["lr"])
+        self.epochs = int(cfg["epochs"])
+        self.batch_size = int(cfg["batch_size"])
+        self.patience = int(cfg["patience"])
+        self.seed = int(cfg["seed"])
+        self.lag = int(cfg["lag"])
+        self.normalisation = str(cfg["normalisation"])
+        self.rate_hz = float(cfg["rate_hz"])
+        self.leaky_slope = float(cfg["leaky_slope"])
+        self.lr_final_ratio = float(cfg["lr_final_ratio"])
+        self.warmup_fraction = float(cfg["warmup_fraction"])
+        self.val_fraction = float(cfg["val_fraction"])
+        self.threads = int(cfg["threads"])
+        self.max_time_s = float(cfg["max_time_s"])
+        self.stats_samples = int(cfg["stats_samples"])
+        self.device = device
+        self.progress = progress
+        if self.normalisation not in NORMALISATIONS:
+            raise PrecompError(f"normalisation must be one of {', '.join(NORMALISATIONS)}, got {self.normalisation!r}")
+        if self.history < 1 or self.lag < 0:
+            raise PrecompError(f"history must be >= 1 and lag >= 0, got {self.history}, {self.lag}")
+        self.net_: Any = None
+        self._infer: Any = None
+        self.meta: dict[str, Any] = {}
+        self.history_: list[dict[str, float]] = []
+        self.validation_: dict[str, Any] = {}
+
+    # ---- configuration
+
+    def config(self) -> dict[str, Any]:
+        """The constructor arguments that define the model and its training (JSON-able)."""
+        return {
+            "hidden": list(self.hidden),
+            "history": self.history,
+            "lag": self.lag,
+            "normalisation": self.normalisation,
+            "rate_hz": self.rate_hz,
+            "leaky_slope": self.leaky_slope,
+            "lr": self.lr,
+            "lr_final_ratio": self.lr_final_ratio,
+            "warmup_fraction": self.warmup_fraction,
+            "epochs": self.epochs,
+            "batch_size": self.batch_size,
+            "patience": self.patience,
+            "val_fraction": self.val_fraction,
+            "seed": self.seed,
+            "stats_samples": self.stats_samples,
+        }
+
+    def _torch_device(self) -> str:
+        import torch
+
+        if self.device == "auto":
+            return "cuda" if torch.cuda.is_available() else "cpu"
+        if self.device not in ("cpu", "cuda"):
+            raise PrecompError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.device == "cuda" and not torch.cuda.is_available():
+            raise PrecompError("device cuda requested but torch sees no CUDA device")
+        return self.device
+
+    def _new_net(self) -> Any:
+        return AxisNet(self.history, self.hidden, self.leaky_slope, self.normalisation == "relative")
+
+    # ---- fitting
+
+    def fit(self, runs: Sequence[Run], axis: str | int) -> AxisModel:
+        """Train on one axis of ``runs`` (``precomp.logs.Run``); the validation split holds out whole runs."""
+        if not runs:
+            raise PrecompError("no runs to train on")
+        series = [axis_series(run, axis, self.rate_hz) for run in runs]
+        self.meta = {"axis": axis if isinstance(axis, str) else runs[0].reference.axes[axis]}
+        return self.fit_series(series, names=[_run_name(run, k) for k, run in enumerate(runs)])
+
+    def fit_series(
+        self, series: Sequence[tuple[np.ndarray, np.ndarray]], names: Sequence[str] | None = None
+    ) -> AxisModel:
+        """Train on (reference, measured) pairs of 1-D arrays in m at ``rate_hz``, one pair per run."""
+        import torch
+
+        train_idx, val_idx = split_runs(len(series), self.val_fraction, self.seed)
+        train = _Samples([series[k] for k in train_idx], self.history, self.lag)
+        val = _Samples([series[k] for k in val_idx], self.history, self.lag)
+        device = self._torch_device()
+        if device == "cuda":  # cuBLAS needs a fixed workspace to be deterministic (set before its first use)
+            os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+
+        old_threads = torch.get_num_threads()
+        old_det = torch.are_deterministic_algorithms_enabled()
+        if self.threads > 0:
+            torch.set_num_threads(self.threads)
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        t_start = time.perf_counter()
+        try:
+            torch.manual_seed(self.seed)
+            net = self._new_net()
+            self._set_normalisation(net, train)
+            net = net.to(device)
+            best = self._train(net, train, val, device)
+            net.load_state_dict(best)
+        finally:
+            torch.set_num_threads(old_threads)
+            torch.use_deterministic_algorithms(old_det)
+        train_s = time.perf_counter() - t_start
+
+        self.net_ = net.eval()
+        self._infer = None
+        err = self._errors(val)
+        run_names = list(names) if names is not None else [str(k) for k in range(len(series))]
+        self.validation_ = {
+            "mean_um": float(err.mean() * 1e6),
+            "std_um": float(err.std() * 1e6),
+            "rms_um": float(np.sqrt(np.mean(err**2)) * 1e6),
+            "n_samples": len(val),
+            "runs": [run_names[k] for k in val_idx],
+        }
+        self.meta.update(
+            {
+                "train_runs": [run_names[k] for k in train_idx],
+                "n_train_samples": len(train),
+                "train_time_s": train_s,
+                "epochs_run": len(self.history_),
+                "device": device,
+                "validation": self.validation_,
+            }
+        )
+        return self
+
+    def _set_normalisation(self, net: Any, train: _Samples) -> None:
+        """Per-input offsets and scales and the output's from a seeded subsample of the training windows."""
+        import torch
+
+        rng = np.random.default_rng(self.seed)
+        n = min(len(train), self.stats_samples)
+        pick = np.sort(rng.choice(len(train), size=n, replace=False)) if n < len(train) else np.arange(len(train))
+        w = train.window_view()[train.starts[pick]]
+        y = train.target[pick]
+        if self.normalisation == "relative":
+            w = w - w[:, -1:]
+            y = y - train.seq[train.starts[pick] + self.history - 1]
+        in_offset, in_scale = w.mean(axis=0), w.std(axis=0)
+        in_scale = np.maximum(in_scale, max(float(in_scale.max()) * 1e-3, 1e-9))
+        out_offset, out_scale = float(y.mean()), max(float(y.std()), 1e-9)
+        net.in_offset.copy_(torch.as_tensor(in_offset))
+        net.in_scale.copy_(torch.as_tensor(in_scale))
+        net.out_offset.fill_(out_offset)
+        net.out_scale.fill_(out_scale)
+
+    def _normalised_target(self, net: Any, s: _Samples) -> np.ndarray:
+        y = s.target
+        if net.relative:
+            y = y - s.seq[s.starts + self.history - 1]
+        return ((y - float(net.out_offset)) / float(net.out_scale)).astype(np.float32)
+
+    def _train(self, net: Any, train: _Samples, val: _Samples, device: str) -> dict[str, Any]:
+        """Adam + warm-up/cosine learning rate, MSE, early stopping on validation; returns the best state."""
+        import torch
+        from tqdm import tqdm
+
+        seq = torch.as_tensor(train.seq, dtype=torch.float32, device=device)
+        view = seq.unfold(0, self.history, 1)  # a view: no copy of history x the data
+        starts = torch.as_tensor(train.starts, device=device)
+        target = torch.as_tensor(self._normalised_target(net, train), device=device)
+        v_seq = torch.as_tensor(val.seq, dtype=torch.float32, device=device)
+        v_view = v_seq.unfold(0, self.history, 1)
+        v_starts = torch.as_tensor(val.starts, device=device)
+        v_target = torch.as_tensor(self._normalised_target(net, val), device=device)
+        out_scale_um = float(net.out_scale) * 1e6
+
+        n = len(train)
+        bs = min(self.batch_size, n)
+        steps_per_epoch = max(1, n // bs)  # drop the last partial batch: equal-size steps
+        total = steps_per_epoch * self.epochs
+        warmup = max(1, int(self.warmup_fraction * total))
+        final = self.lr_final_ratio
+
+        def lr_factor(step: int) -> float:
+            if step < warmup:
+                return (step + 1) / warmup
+            p = (step - warmup) / max(1, total - warmup)
+            if self.max_time_s > 0:  # a time budget: decay by the time spent too (then timing-dependent)
+                p = max(p, (time.perf_counter() - t0) / self.max_time_s)
+            p = min(1.0, p)
+            return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * p))
+
+        t0 = time.perf_counter()
+        opt = torch.optim.Adam(net.parameters(), lr=self.lr)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
+        gen = torch.Generator(device="cpu").manual_seed(self.seed)
+        best_state = copy.deepcopy(net.state_dict())
+        best_val = math.inf
+        since_best = 0
+        self.history_ = []
+        bar = tqdm(range(self.epochs), desc="train", unit="epoch", file=sys.stderr, disable=not self.progress)
+        for epoch in bar:
+            net.train()
+            perm = torch.randperm(n, generator=gen).to(device)
+            acc = torch.zeros((), device=device)
+            for b in range(steps_per_epoch):
+                idx = perm[b * bs : (b + 1) * bs]
+                x = net.normalise_inputs(view[starts[idx]])
+                loss = torch.nn.functional.mse_loss(net.mlp(x)[:, 0], target[idx])
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                sched.step()
+                acc += loss.detach()
+            train_um = math.sqrt(float(acc) / steps_per_epoch) * out_scale_um
+            val_um = math.sqrt(self._mse(net, v_view, v_starts, v_target)) * out_scale_um
+            self.history_.append({"epoch": epoch, "train_rms_um": train_um, "val_rms_um": val_um})
+            bar.set_postfix(train_um=f"{train_um:.2f}", val_um=f"{val_um:.2f}")
+            if val_um < best_val:
+                best_val, since_best = val_um, 0
+                best_state = copy.deepcopy(net.state_dict())
+            else:
+                since_best += 1
+            if since_best >= self.patience:
+                break
+            if self.max_time_s > 0 and time.perf_counter() - t0 > self.max_time_s:
+                break
+        bar.close()
+        return best_state
+
+    @staticmethod
+    def _mse(net: Any, view: Any, starts: Any, target: Any, chunk: int = 32768) -> float:
+        import torch
+
+        net.eval()
+        total = 0.0
+        with torch.no_grad():
+            for a in range(0, len(starts), chunk):
+                x = net.normalise_inputs(view[starts[a : a + chunk]])
+                total += float(((net.mlp(x)[:, 0] - target[a : a + chunk]) ** 2).sum())
+        return total / max(1, len(starts))
+
+    def _errors(self, s: _Samples) -> np.ndarray:
+        """Prediction minus measurement (m) for every window of ``s`` (float64 inference)."""
+        w = s.window_view()
+        out = np.empty(len(s))
+        for a in range(0, len(s), 32768):
+            out[a : a + 32768] = self.predict_windows(w[s.starts[a : a + 32768]])
+        return out - s.target
+
+    # ---- inference
+
+    def _inference_net(self) -> Any:
+        """A float64 CPU copy of the trained network (predictions and Jacobians in double precision)."""
+        if self.net_ is None:
+            raise PrecompError("the ANN model is not trained or loaded")
+        if self._infer is None:
+            self._infer = copy.deepcopy(self.net_).to("cpu", dtype=_float64()).eval()
+            for p in self._infer.parameters():
+                p.requires_grad_(False)
+        return self._infer
+
+    def windows(self, reference_1d: np.ndarray) -> np.ndarray:
+        """Input windows (N × history, m) of a reference of one axis; see :func:`windows`."""
+        return windows(reference_1d, self.history, self.lag)
+
+    def predict_windows(self, windows_m: np.ndarray) -> np.ndarray:
+        """Outputs (M,) in m for input windows (M × history, m; each row oldest first, newest last)."""
+        import torch
+
+        w = np.asarray(windows_m, dtype=float)
+        if w.ndim != 2 or w.shape[1] != self.history:
+            raise PrecompError(f"expected windows of shape (M, {self.history}), got {w.shape}")
+        with torch.no_grad():
+            return self._inference_net()(torch.from_numpy(np.ascontiguousarray(w))).numpy().copy()
+
+    def predict(self, reference_1d: np.ndarray) -> np.ndarray:
+        """Predicted positions gamma_0 .. gamma_{N-1} (N,) in m of a 400 Hz reference of this axis (N,) in m."""
+        return self.predict_windows(self.windows(reference_1d))
+
+    def jacobian_windows(self, windows_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Outputs (M,) and their gradients (M × history): ``g[m, k] = d out_m / d windows[m, k]``.
+
+        One batched backward pass (each output depends only on its own window).
+        """
+        import torch
+
+        w = torch.tensor(np.asarray(windows_m, dtype=float), requires_grad=True)
+        out = self._inference_net()(w)
+        (grad,) = torch.autograd.grad(out.sum(), w)
+        return out.detach().numpy(), grad.numpy()
+
+    def jacobian(self, reference_1d: np.ndarray, dense: bool = True) -> np.ndarray:
+        """d gamma / d r of :meth:`predict` for a reference (N,), m/m.
+
+        ``dense=True``: an N × N array J with ``J[i, j] = d gamma_i / d r_j`` (lower triangular band;
+        the padding before the start counts as r_0, so column 0 collects it).
+        ``dense=False``: the band B (N × history) with ``B[i, k] = d gamma_i / d r_{i-lag-history+1+k}``,
+        where indices below 0 stand for r_0 (sum those entries for the derivative with respect to r_0).
+        """
+        _, band = self.jacobian_windows(self.windows(reference_1d))
+        if not dense:
+            return band
+        return band_to_dense(band, self.lag)
+
+    def numpy_weights(self) -> dict[str, Any]:
+        """The network as float64 NumPy arrays, for evaluation without torch (see :func:`numpy_forward`).
+
+        ``layers``: [(W (n_out × n_in), b (n_out,)), ...]; ``slope``; ``relative``; ``in_offset``/``in_scale``
+        (history,), ``out_offset``/``out_scale`` (floats); ``history``; ``lag``.
+        """
+        net = self._inference_net()
+        linear = [m for m in net.mlp if hasattr(m, "weight")]
+        return {
+            "layers": [(m.weight.numpy().copy(), m.bias.numpy().copy()) for m in linear],
+            "slope": self.leaky_slope,
+            "relative": bool(net.relative),
+            "in_offset": net.in_offset.numpy().copy(),
+            "in_scale": net.in_scale.numpy().copy(),
+            "out_offset": float(net.out_offset),
+            "out_scale": float(net.out_scale),
+            "history": self.history,
+            "lag": self.lag,
+        }
+
+    # ---- files
+
+    def state(self) -> dict[str, Any]:
+        """Everything :meth:`save` writes: format, configuration, weights (CPU tensors), metadata."""
+        if self.net_ is None:
+            raise PrecompError("the ANN model is not trained or loaded")
+        return {
+            "format": FILE_FORMAT,
+            "version": FILE_VERSION,
+            "config": self.config(),
+            "state_dict": {k: v.detach().cpu().clone() for k, v in self.net_.state_dict().items()},
+            "meta": _jsonable(self.meta),
+        }
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the model to ``path`` (a torch file; written to a temporary name, then renamed)."""
+        import torch
+
+        buf = io.BytesIO()
+        torch.save(self.state(), buf)
+        with atomic_write(path, "wb") as fh:
+            fh.write(buf.getvalue())
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, machine: Any = None, device: str = "auto") -> AxisModel:
+        """Read a model saved by :meth:`save`; with ``machine``, refuse a model made for another machine."""
+        import torch
+
+        try:
+            state = torch.load(Path(path), map_location="cpu", weights_only=True)
+        except FileNotFoundError:
+            raise PrecompError(f"{path}: no such model file") from None
+        except Exception as exc:  # corrupt or foreign files: one clear line
+            raise PrecompError(f"{path}: not a precomp ANN model ({type(exc).__name__})") from None
+        return cls.from_state(state, machine=machine, device=device, source=str(path))
+
+    @classmethod
+    def from_state(
+        cls, state: dict[str, Any], machine: Any = None, device: str = "auto", source: str = "model"
+    ) -> AxisModel:
+        """Rebuild a model from :meth:`state`'s dict (used by :meth:`load`)."""
+        if not isinstance(state, dict) or state.get("format") != FILE_FORMAT:
+            raise PrecompError(f"{source}: not a precomp ANN model")
+        if int(state.get("version", 0)) > FILE_VERSION:
+            raise PrecompError(f"{source}: model file version {state['version']} is newer than this precomp")
+        cfg = dict(state["config"])
+        model = cls(device=device, progress=False, **cfg)
+        meta = dict(state.get("meta", {}))
+        if machine is not None:
+            from precomp.ident.io import check_machine
+
+            check_machine(meta, machine)
+        net = model._new_net()
+        net.load_state_dict(state["state_dict"])
+        model.net_ = net.to(model._torch_device()).eval()
+        model.meta = meta
+        model.validation_ = dict(meta.get("validation", {}))
+        return model
+
+
+def numpy_forward(weights: dict[str, Any], windows_m: np.ndarray) -> np.ndarray:
+    """Outputs (M,) in m of :meth:`AxisModel.numpy_weights` for windows (M × history, m), in NumPy."""
+    w = np.asarray(windows_m, dtype=float)
+    x = (w - w[:, -1:] if weights["relative"] else w) - weights["in_offset"]
+    x = x / weights["in_scale"]
+    *hidden, (w_out, b_out) = weights["layers"]
+    for wl, bl in hidden:
+        x = x @ wl.T + bl
+        x = np.where(x > 0, x, weights["slope"] * x)
+    y = (x @ w_out.T + b_out)[:, 0] * weights["out_scale"] + weights["out_offset"]
+    return y + w[:, -1] if weights["relative"] else y
+
+
+def band_to_dense(band: np.ndarray, lag: int = 1) -> np.ndarray:
+    """Dense N × N Jacobian from the band of :meth:`AxisModel.jacobian` (``dense=False``)."""
+    n, h = band.shape
+    rows = np.arange(n)[:, None]
+    cols = rows - lag - h + 1 + np.arange(h)[None, :]
+    dense = np.zeros((n, n))
+    inside = (cols > 0) & (cols < n)
+    dense[np.broadcast_to(rows, cols.shape)[inside], cols[inside]] = band[inside]
+    dense[:, 0] += np.where(cols <= 0, band, 0.0).sum(axis=1)
+    return dense
+
+
+def _float64() -> Any:
+    import torch
+
+    return torch.float64
+
+
+def _run_name(run: Run, k: int) -> str:
+    for key in ("file", "name"):
+        if key in run.meta:
+            return str(run.meta[key])
+    return f"run{k}"
+
+
+def _jsonable(obj: Any) -> Any:
+    """Plain JSON types only (what ``torch.load(weights_only=True)`` accepts back)."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, str | int | float | bool) or obj is None:
+        return obj
+    return str(obj)
+
+
+# --------------------------------------------------------------------------- data sets and the train pipeline
+
+
+def read_runs(paths: Sequence[Path], progress: bool = True) -> list[Run]:
+    """Read MCAP runs (``precomp.logs.read_run``); ``meta["file"]`` names each by its file name."""
+    from tqdm import tqdm
+
+    from precomp.logs import read_run
+
+    runs = []
+    for p in tqdm(paths, desc="read", unit="run", file=sys.stderr, disable=not progress):
+        run = read_run(p)
+        run.meta["file"] = p.name
+        runs.append(run)
+    return runs
+
+
+def train_models(
+    runs: Sequence[Run], axes: Sequence[str] | None = None, progress: bool = True, **options: Any
+) -> dict[str, AxisModel]:
+    """One :class:`AxisModel` per axis (default: every axis of the runs), trained with ``options``."""
+    if not runs:
+        raise PrecompError("no runs to train on")
+    names = tuple(runs[0].reference.axes)
+    for r in runs:
+        if tuple(r.reference.axes) != names:
+            raise PrecompError(f"runs have different axes: {', '.join(names)} and {', '.join(r.reference.axes)}")
+    from precomp.ident.io import machine_of_runs
+
+    machine = machine_of_runs(runs)
+    models = {}
+    for axis in axes or names:
+        axis_index(axis, names)
+        if progress:
+            print(f"training the {axis} axis", file=sys.stderr)
+        model = AxisModel(progress=progress, **options).fit(runs, axis)
+        model.meta.update(machine)
+        models[axis] = model
+    return models
+
+
+def save_models(
+    models: dict[str, AxisModel], out_dir: str | os.PathLike, data: Sequence[Path], **extra: Any
+) -> dict[str, Any]:
+    """Write ``ann_<axis>.pt`` per model and ``metadata.json`` (each written to a temporary name, then renamed).
+
+    Every model file carries the common metadata too (machine, preset hash, data-set hash), so
+    :meth:`AxisModel.load` can check it alone. Returns the metadata written.
+    """
+    from precomp.ident.io import model_metadata, write_metadata
+
+    out = Path(out_dir)
+    first = next(iter(models.values()))
+    machine = {"machine": first.meta.get("machine"), "preset_hash": first.meta.get("preset_hash")}
+    common = model_metadata(machine, data, **extra)
+    per_axis: dict[str, Any] = {}
+    for axis, model in models.items():
+        model.meta.update(common)
+        model.save(out / f"ann_{axis}.pt")
+        per_axis[axis] = {
+            "file": f"ann_{axis}.pt",
+            "validation": model.validation_,
+            "train_time_s": model.meta["train_time_s"],
+            "epochs_run": model.meta["epochs_run"],
+            "n_train_samples": model.meta["n_train_samples"],
+            "device": model.meta["device"],
+        }
+    meta = {
+        **common,
+        "kind": "ann",
+        "rate_hz": first.rate_hz,
+        "history": first.history,
+        "lag": first.lag,
+        "normalisation": first.normalisation,
+        "config": first.config(),
+        "axes": per_axis,
+    }
+    write_metadata(out / "metadata.json", meta)
+    return meta
+
+
+def require_optimizer() -> Any:
+    """The optimizer entry point the training generations need (``precomp.optimize.pipeline.optimize_reference``).
+
+    Interface: ``optimize_reference(target: Trajectory, models_dir: Path, machine: Machine) -> Trajectory``,
+    the stage-1 + stage-2 reference for a target trajectory, optimised with the models in ``models_dir``.
+    """
+    try:
+        from precomp.optimize.pipeline import optimize_reference
+    except ImportError:
+        raise PrecompError("--generations > 1 needs precomp.optimize (not available yet)") from None
+    return optimize_reference
+
+
+def optimize_and_collect(
+    models_dir: Path, out_dir: Path, machine: Any, generation: int, seed: int, progress: bool = True
+) -> list[Path]:
+    """The paper's §3.3.2 exploitation data: regular shapes optimised with the current models, run on the machine.
+
+    Returns the MCAP files written to ``out_dir`` (one per shape, deterministic for ``seed`` and ``generation``).
+    """
+    from tqdm import tqdm
+
+    from precomp import excite
+    from precomp.logs import write_run
+
+    optimize_reference = require_optimizer()
+    cfg = _generation_config()
+    rng = np.random.default_rng(np.random.SeedSequence([seed, generation, 0x6E6]))
+    files = []
+    for k in tqdm(range(cfg["shapes"]), desc=f"generation {generation}", file=sys.stderr, disable=not progress):
+        target = excite.shapes(rng, cfg["shape_duration_s"], machine.limits)
+        reference = optimize_reference(target, models_dir=models_dir, machine=machine)
+        run = machine.run(reference, seed=int(rng.integers(2**31)))
+        run.meta = {**run.meta, "generation": generation, "excitation": "optimized_shape"}
+        path = out_dir / f"gen{generation}_{k:05d}.mcap"
+        write_run(run, path)
+        files.append(path)
+    return files
+
+
+def _generation_config() -> dict[str, Any]:
+    with open(CONFIG_PATH, "rb") as fh:
+        return tomllib.load(fh)["generations"]
+
+
+def train(
+    data: Sequence[str | os.PathLike],
+    out_dir: str | os.PathLike,
+    axes: Sequence[str] | None = None,
+    generations: int = 1,
+    preset: str | None = None,
+    progress: bool = True,
+    **options: Any,
+) -> dict[str, Any]:
+    """``precomp train``: per-axis models from MCAP runs (files or folders) into ``out_dir``; returns the metadata.
+
+    With ``generations`` G > 1 (the paper's §3.3.2), generation g's models optimise regular shapes
+    that are run on the machine (``preset``, default: the one recorded in the runs) and added to the
+    data of generation g + 1; the models of the last generation are the result.
+    """
+    from precomp.ident.io import expand_data_paths, machine_info, machine_of_runs
+
+    if generations < 1:
+        raise PrecompError(f"--generations must be at least 1, got {generations}")
+    if generations > 1:
+        require_optimizer()  # before hours of training, not after
+    paths = expand_data_paths(data, ".mcap")
+    out = Path(out_dir)
+    meta: dict[str, Any] = {}
+    for gen in range(1, generations + 1):
+        runs = read_runs(paths, progress)
+        recorded = machine_of_runs(runs)
+        if preset is not None and recorded["preset_hash"] not in (None, machine_info(preset)["preset_hash"]):
+            raise PrecompError(f"the runs were made on preset {recorded['machine']}, not {preset}")
+        models = train_models(runs, axes, progress, **options)
+        meta = save_models(models, out, paths, generation=gen, generations=generations)
+        if gen < generations:
+            from precomp.machine import load_machine
+
+            machine = load_machine(preset or recorded["machine"])
+            seed = int(options.get("seed", load_defaults()["seed"]))
+            paths = paths + optimize_and_collect(out, out / f"generation_{gen}", machine, gen, seed, progress)
+    return meta

@@ -1,0 +1,156 @@
+"""Prediction errors of the shipped models, the paper's Table 2a (``precomp validate-models``).
+
+(a) on the ANN's validation split (the whole runs it held out; needs the data), and (b) on the
+baselines of the five test geometries at the paper's times, run on the simulated stage. Errors are
+prediction minus measurement, reported as mean and standard deviation in µm per axis.
+"""
+
+from __future__ import annotations
+
+import sys
+import tomllib
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from precomp.errors import PrecompError
+
+CONFIG_PATH = Path(__file__).with_name("validate.toml")
+
+
+def load_config() -> dict[str, Any]:
+    """The defaults of ``validate.toml``."""
+    with open(CONFIG_PATH, "rb") as fh:
+        return tomllib.load(fh)
+
+
+def error_stats(errors_m: np.ndarray) -> dict[str, float]:
+    """``{"mean_um", "std_um"}`` of prediction errors given in m."""
+    e = np.asarray(errors_m, dtype=float)
+    return {"mean_um": float(e.mean() * 1e6), "std_um": float(e.std() * 1e6)}
+
+
+class Models:
+    """The LTI model and the per-axis ANNs of a model folder, checked against one machine."""
+
+    def __init__(self, models_dir: str | Path, machine: Any) -> None:
+        from precomp.ident.ann import AxisModel
+        from precomp.ident.io import check_machine
+        from precomp.ident.lti import LTIModel
+
+        folder = Path(models_dir)
+        self.axes = tuple(machine.axes)
+        self.ann = {a: AxisModel.load(folder / f"ann_{a}.pt", machine=machine) for a in self.axes}
+        self.lti = None
+        if (folder / "lti.json").is_file():
+            self.lti = LTIModel.load(folder / "lti.json")
+            check_machine(self.lti.meta, machine)
+
+    def predict(self, reference: np.ndarray) -> dict[str, np.ndarray]:
+        """Predicted positions (N × axes, m) of each model for a reference (N × axes, m, 400 Hz)."""
+        out = {"ann": np.stack([self.ann[a].predict(reference[:, j]) for j, a in enumerate(self.axes)], axis=1)}
+        if self.lti is not None:
+            out["lti"] = self.lti.simulate(reference, rate_hz=self.ann[self.axes[0]].rate_hz)
+        return out
+
+
+def _table(errors: dict[str, list[np.ndarray]], axes: Sequence[str]) -> dict[str, Any]:
+    """Per model and axis, the stats of the pooled errors (lists of N × axes arrays)."""
+    table: dict[str, Any] = {}
+    for model, parts in errors.items():
+        pooled = np.concatenate(parts, axis=0)
+        table[model] = {a: error_stats(pooled[:, j]) for j, a in enumerate(axes)}
+    return table
+
+
+def validation_split(models: Models, data: Sequence[str | Path], progress: bool = True) -> dict[str, Any]:
+    """(a): both models on the runs the ANN held out for validation (found by file name in ``data``)."""
+    from precomp.ident.ann import read_runs
+    from precomp.ident.io import expand_data_paths
+
+    names = set(models.ann[models.axes[0]].validation_.get("runs", []))
+    paths = [p for p in expand_data_paths(data, ".mcap") if p.name in names]
+    if not paths:
+        raise PrecompError("none of the ANN's validation runs is in the given data")
+    errors: dict[str, list[np.ndarray]] = {}
+    for run in read_runs(paths, progress):
+        for model, pred in models.predict(run.reference.r).items():
+            errors.setdefault(model, []).append(pred - run.measured)
+    return _table(errors, models.axes)
+
+
+def geometry_baselines(
+    models: Models, machine: Any, config: dict[str, Any] | None = None, progress: bool = True
+) -> dict[str, Any]:
+    """(b): both models on the baselines of the test parts at the paper's times, run on ``machine``.
+
+    Returns ``{"by_amax": {"1": table, "3": table}, "parts": {name: {"1": table, ...}}}`` where a table
+    is ``{model: {axis: {"mean_um", "std_um"}}}``; "by_amax" pools the five parts.
+    """
+    from tqdm import tqdm
+
+    from precomp.geometry import bundled_geometry, load_part
+    from precomp.trajectory import baseline
+
+    cfg = (config or load_config())["geometries"]
+    amaxes = [float(a) for a in cfg["amax_m_s2"]]
+    parts = [k for k, v in cfg.items() if isinstance(v, list) and k != "amax_m_s2"]
+    pooled: dict[str, dict[str, list[np.ndarray]]] = {}
+    per_part: dict[str, Any] = {}
+    cells = [(k, name, j) for k, name in enumerate(parts) for j in range(len(amaxes))]
+    for k, name, j in tqdm(cells, desc="geometries", file=sys.stderr, disable=not progress):
+        path = bundled_geometry(name)
+        if path is None:
+            raise PrecompError(f"bundled geometry {name} not found")
+        ref = baseline(load_part(path, limits=machine.limits).outer, float(cfg[name][j]))
+        run = machine.run(ref, seed=int(cfg["seed"]) + 10 * k + j)
+        seen = machine.limit(ref)[0] if cfg.get("use_limited_setpoints", True) and hasattr(machine, "limit") else ref.r
+        key = f"{amaxes[j]:g}"
+        errors = {model: pred - run.measured for model, pred in models.predict(seen).items()}
+        per_part.setdefault(name, {})[key] = _table({m: [e] for m, e in errors.items()}, models.axes)
+        for model, e in errors.items():
+            pooled.setdefault(key, {}).setdefault(model, []).append(e)
+    return {"by_amax": {key: _table(errs, models.axes) for key, errs in pooled.items()}, "parts": per_part}
+
+
+def validate_models(
+    models_dir: str | Path,
+    machine: Any = None,
+    data: Sequence[str | Path] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Table 2a: ``{"validation": {"lti", "ann"}, "geometries": {"lti", "ann"}, ...}`` (µm per axis).
+
+    ``machine``: a Machine (default: the preset recorded in the ANN metadata). "validation" needs
+    ``data`` (the folders the models were trained from); without it the ANN's figures recorded at
+    training time are given and the LTI's are null. "geometries" is a_max 1 (the paper's headline
+    column); "geometries_by_amax" and "parts" hold every cell.
+    """
+    from precomp.ident.io import read_metadata
+    from precomp.machine import load_machine
+
+    folder = Path(models_dir)
+    if machine is None:
+        meta = read_metadata(folder / "metadata.json")
+        if not meta.get("machine"):
+            raise PrecompError(f"{folder}: the models record no machine preset; name one with --preset")
+        machine = load_machine(meta["machine"])
+    models = Models(folder, machine)
+    if data:
+        validation = validation_split(models, data, progress)
+    else:
+        validation = {
+            "ann": {a: {k: m.validation_[k] for k in ("mean_um", "std_um")} for a, m in models.ann.items()},
+            "lti": None,
+        }
+    geo = geometry_baselines(models, machine, progress=progress)
+    first = next(iter(geo["by_amax"]))
+    return {
+        "validation": validation,
+        "geometries": geo["by_amax"][first],
+        "geometries_by_amax": geo["by_amax"],
+        "parts": geo["parts"],
+        "machine": {"machine": machine.name, "preset_hash": machine.preset_hash},
+    }

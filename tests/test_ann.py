@@ -1,0 +1,311 @@
+"""Per-axis ANN models (precomp.ident.ann): structure, training, determinism, files, Jacobian."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from precomp.errors import PrecompError  # noqa: E402
+from precomp.ident import ann  # noqa: E402
+from precomp.logs import Run  # noqa: E402
+from precomp.trajectory import Trajectory  # noqa: E402
+
+RATE = 400.0
+NET = {"hidden": (24, 16, 8), "history": 40, "batch_size": 256, "threads": 1}
+SMALL = {**NET, "progress": False}
+
+
+# --------------------------------------------------------------------------- a small nonlinear stand-in machine
+
+
+def _reference(n: int, seed: int, amp: float = 0.05) -> np.ndarray:
+    """Smooth random reference (m) starting at rest: low-pass filtered noise."""
+    rng = np.random.default_rng(seed)
+    f = np.fft.rfftfreq(n, 1 / RATE)
+    spec = (rng.normal(size=f.size) + 1j * rng.normal(size=f.size)) * np.exp(-((f / 2.0) ** 2))
+    spec[0] = 0
+    r = np.fft.irfft(spec, n)
+    r = amp * r / np.max(np.abs(r)) + rng.uniform(-0.05, 0.05)
+    ramp = np.minimum(1.0, np.arange(n) / (0.2 * RATE))
+    return r * ramp + (1 - ramp) * r[0]
+
+
+def _simulate(r: np.ndarray, sub: int = 4) -> np.ndarray:
+    """A PD-controlled mass with Coulomb friction and cogging, following r (linearly interpolated)."""
+    m, kp, kd, fc, cog = 4.0, 4e5, 2.5e3, 8.0, 3.0
+    dt = 1 / (RATE * sub)
+    x, v, r_prev = r[0], 0.0, r[0]
+    out = np.empty_like(r)
+    for i in range(len(r)):
+        vr = (r[i] - r_prev) * RATE
+        for s in range(sub):
+            rr = r_prev + (r[i] - r_prev) * (s + 1) / sub
+            f = kp * (rr - x) + kd * (vr - v) - fc * np.tanh(v / 1e-3) - cog * np.sin(2 * np.pi * x / 0.004)
+            v += f / m * dt
+            x += v * dt
+        out[i] = x
+        r_prev = r[i]
+    return out
+
+
+def _run(n: int, seed: int, rate_factor: int = 1, meta: dict | None = None) -> Run:
+    """A two-axis run; x follows the stand-in machine, y is x's twin with another seed."""
+    r = np.stack([_reference(n, seed), _reference(n, seed + 1000)], axis=1)
+    y = np.stack([_simulate(r[:, 0]), _simulate(r[:, 1])], axis=1)
+    if rate_factor > 1:  # the same motion logged faster: hold each sample (subsampling must recover it)
+        r, y = np.repeat(r, rate_factor, axis=0), np.repeat(y, rate_factor, axis=0)
+    ref = Trajectory(r, RATE * rate_factor)
+    return Run(ref, y, np.zeros(len(r), bool), meta=dict(meta or {}, name=f"synthetic{seed}"))
+
+
+@pytest.fixture(scope="module")
+def runs() -> list[Run]:
+    return [_run(1200, seed) for seed in range(8)]
+
+
+@pytest.fixture(scope="module")
+def trained(runs: list[Run]) -> ann.AxisModel:
+    return ann.AxisModel(epochs=12, lr=3e-3, seed=1, patience=50, **SMALL).fit(runs, "x")
+
+
+# --------------------------------------------------------------------------- structure
+
+
+def test_paper_network_has_117322_weights():
+    net = ann.AxisNet()
+    assert ann.n_weights(net) == 117_322
+    assert net(torch.zeros(3, 200)).shape == (3,)
+
+
+def test_import_does_not_import_torch():
+    code = "import sys, precomp.ident.ann; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
+
+
+def test_windows_follow_eq4_indexing():
+    r = np.arange(10.0)
+    w = ann.windows(r, history=4, lag=1)
+    assert w.shape == (10, 4)
+    # output i sees r_{i-4} .. r_{i-1}; before the start the first sample (rest)
+    np.testing.assert_array_equal(w[0], [0, 0, 0, 0])
+    np.testing.assert_array_equal(w[2], [0, 0, 0, 1])
+    np.testing.assert_array_equal(w[9], [5, 6, 7, 8])
+    np.testing.assert_array_equal(ann.windows(r, history=4, lag=0)[9], [6, 7, 8, 9])
+
+
+def test_axis_series_subsamples_integer_multiples_only():
+    slow, fast = _run(300, 3), _run(300, 3, rate_factor=2)
+    for a, b in zip(ann.axis_series(slow, "y"), ann.axis_series(fast, "y"), strict=True):
+        np.testing.assert_array_equal(a, b)
+    odd = Run(Trajectory(np.zeros((50, 2)), 1000.0), np.zeros((50, 2)), np.zeros(50, bool))
+    with pytest.raises(PrecompError, match="1000 Hz"):
+        ann.axis_series(odd, "x")
+    with pytest.raises(PrecompError, match="axis 'z'"):
+        ann.axis_series(slow, "z")
+
+
+# --------------------------------------------------------------------------- training
+
+
+def test_split_is_by_whole_runs_and_seeded():
+    tr, va = ann.split_runs(10, 0.2, seed=4)
+    assert len(va) == 2 and len(tr) == 8
+    assert sorted(np.concatenate([tr, va]).tolist()) == list(range(10))
+    np.testing.assert_array_equal(va, ann.split_runs(10, 0.2, seed=4)[1])
+    assert any(not np.array_equal(va, ann.split_runs(10, 0.2, seed=s)[1]) for s in range(5, 10))
+    with pytest.raises(PrecompError, match="at least 2 runs"):
+        ann.split_runs(1, 0.2, seed=0)
+
+
+def test_training_holds_out_whole_runs(trained: ann.AxisModel, runs: list[Run]):
+    val_names = set(trained.validation_["runs"])
+    train_names = set(trained.meta["train_runs"])
+    assert val_names and train_names and not val_names & train_names
+    assert val_names | train_names == {r.meta["name"] for r in runs}
+    n_val = sum(r.reference.n for r in runs if r.meta["name"] in val_names)
+    assert trained.validation_["n_samples"] == n_val
+    assert trained.meta["n_train_samples"] == sum(r.reference.n for r in runs) - n_val
+
+
+def test_small_ann_learns_the_stand_in_machine(trained: ann.AxisModel, runs: list[Run]):
+    val = [r for r in runs if r.meta["name"] in set(trained.validation_["runs"])]
+    # the naive predictor gamma_i = r_{i-1} (the newest input): its error is what the model must beat
+    naive = np.concatenate([r.measured[:, 0] - ann.windows(r.reference.r[:, 0], 40, 1)[:, -1] for r in val])
+    err = np.concatenate([trained.predict(r.reference.r[:, 0]) - r.measured[:, 0] for r in val])
+    rms_naive, rms = np.sqrt(np.mean(naive**2)), np.sqrt(np.mean(err**2))
+    assert rms < 0.25 * rms_naive
+    assert trained.validation_["rms_um"] == pytest.approx(rms * 1e6, rel=1e-9)
+    first, last = trained.history_[0]["val_rms_um"], min(h["val_rms_um"] for h in trained.history_)
+    assert last < 0.5 * first
+
+
+def test_same_seed_gives_bit_identical_weights(runs: list[Run]):
+    cfg = dict(epochs=2, seed=7, **SMALL)
+    a = ann.AxisModel(**cfg).fit(runs[:4], "y").net_.state_dict()
+    b = ann.AxisModel(**cfg).fit(runs[:4], "y").net_.state_dict()
+    c = ann.AxisModel(**{**cfg, "seed": 8}).fit(runs[:4], "y").net_.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in a)
+
+
+def test_absolute_normalisation_also_trains(runs: list[Run]):
+    m = ann.AxisModel(epochs=2, seed=0, normalisation="absolute", **SMALL).fit(runs[:4], "x")
+    assert m.net_.relative is False
+    assert np.isfinite(m.validation_["std_um"])
+    with pytest.raises(PrecompError, match="normalisation"):
+        ann.AxisModel(normalisation="log")
+
+
+# --------------------------------------------------------------------------- files
+
+
+def test_save_load_gives_bit_identical_predictions(trained: ann.AxisModel, runs: list[Run], tmp_path):
+    path = tmp_path / "ann_x.pt"
+    trained.save(path)
+    back = ann.AxisModel.load(path)
+    r = runs[0].reference.r[:, 0]
+    np.testing.assert_array_equal(back.predict(r), trained.predict(r))
+    assert back.config() == trained.config()
+    assert back.validation_ == trained.validation_
+    assert [p.name for p in tmp_path.iterdir()] == ["ann_x.pt"]  # no temporary left behind
+
+
+def test_numpy_weights_reproduce_the_torch_model(trained: ann.AxisModel):
+    w = trained.windows(_reference(300, 5))
+    got = ann.numpy_forward(trained.numpy_weights(), w)
+    np.testing.assert_allclose(got, trained.predict_windows(w), rtol=0, atol=1e-12)
+
+
+def test_load_refuses_foreign_files(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(PrecompError, match="not a precomp ANN model"):
+        ann.AxisModel.load(bad)
+    with pytest.raises(PrecompError, match="no such model file"):
+        ann.AxisModel.load(tmp_path / "missing.pt")
+
+
+# --------------------------------------------------------------------------- Jacobian
+
+
+def test_jacobian_matches_autograd_and_finite_differences(trained: ann.AxisModel):
+    r = _reference(120, 42, amp=0.01)
+    out, band = trained.jacobian_windows(trained.windows(r))
+    np.testing.assert_allclose(out, trained.predict(r), rtol=0, atol=1e-15)
+    dense = trained.jacobian(r)
+    assert dense.shape == (120, 120)
+    np.testing.assert_array_equal(ann.band_to_dense(trained.jacobian(r, dense=False), trained.lag), dense)
+
+    net = trained._inference_net()
+    h, lag = trained.history, trained.lag
+
+    def full(x: torch.Tensor) -> torch.Tensor:  # the whole-sequence map, padding included, built independently
+        xp = torch.cat([x[:1].expand(h - 1 + lag), x])
+        return net(xp.unfold(0, h, 1)[: len(x)])
+
+    ref = torch.autograd.functional.jacobian(full, torch.tensor(r)).numpy()
+    np.testing.assert_allclose(dense, ref, rtol=1e-12, atol=1e-12)
+    # causal: gamma_i depends on r_j only for j <= i - lag (gamma_0 sees the rest at r_0 before the start)
+    assert lag == 1 and np.all(np.triu(dense[1:, 1:]) == 0) and np.any(np.tril(dense, k=-1) != 0)
+
+    eps = 1e-9  # piecewise linear network: tiny steps stay on one linear piece
+    for j in (0, 3, 60, 118):
+        rp, rm = r.copy(), r.copy()
+        rp[j] += eps
+        rm[j] -= eps
+        fd = (trained.predict(rp) - trained.predict(rm)) / (2 * eps)
+        np.testing.assert_allclose(fd, dense[:, j], atol=1e-5)
+
+
+# --------------------------------------------------------------------------- machines and the CLI
+
+
+def _machine_meta(preset: dict) -> dict:
+    from precomp.ident.io import machine_info
+
+    return machine_info(preset)
+
+
+def test_model_for_another_preset_is_refused(tmp_path):
+    from precomp.machine.presets import load_preset
+
+    preset = load_preset()
+    other = {**preset, "limits": {**preset["limits"], "velocity_m_s": 1.0}}
+    runs = [_run(400, seed, meta=_machine_meta(preset)) for seed in range(3)]
+    models = ann.train_models(runs, ["x"], progress=False, epochs=1, seed=0, **NET)
+    ann.save_models(models, tmp_path, [])
+    path = tmp_path / "ann_x.pt"
+    assert ann.AxisModel.load(path, machine=preset).meta["preset_hash"] == _machine_meta(preset)["preset_hash"]
+    with pytest.raises(PrecompError, match="model made for preset xy_linear_motor"):
+        ann.AxisModel.load(path, machine=other)
+
+
+def test_runs_from_two_presets_are_refused():
+    runs = [
+        _run(300, 0, meta={"machine": "a", "preset_hash": "1"}),
+        _run(300, 1, meta={"machine": "b", "preset_hash": "2"}),
+    ]
+    with pytest.raises(PrecompError, match="different machines"):
+        ann.train_models(runs, ["x"], progress=False, epochs=1, **NET)
+
+
+def test_cli_train_writes_models_and_metadata(tmp_path, capsys):
+    from precomp.cli import main
+    from precomp.ident.io import read_metadata
+    from precomp.logs import write_run
+    from precomp.machine.presets import load_preset
+
+    meta = _machine_meta(load_preset())
+    data = tmp_path / "data"
+    for seed in range(3):
+        write_run(_run(500, seed, meta=meta), data / f"run_{seed}.mcap")
+    out = tmp_path / "models"
+    assert main(["train", str(data), "-o", str(out), "--epochs", "1", "--threads", "1", "--no-progress"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["ann_x.pt", "ann_y.pt", "metadata.json"]
+    md = read_metadata(out / "metadata.json")
+    assert md["preset_hash"] == meta["preset_hash"] and md["history"] == 200 and md["rate_hz"] == 400.0
+    assert md["normalisation"] == "relative" and len(md["dataset_hash"]) == 64
+    assert set(md["axes"]) == {"x", "y"} and md["axes"]["y"]["validation"]["std_um"] > 0
+    text = capsys.readouterr().out
+    assert "x: ann_x.pt" in text and "validation error" in text
+    model = ann.AxisModel.load(out / "ann_y.pt", machine=load_preset())
+    assert model.meta["dataset_hash"] == md["dataset_hash"]
+
+
+def test_cli_generations_need_the_optimizer(tmp_path, capsys):
+    from precomp.cli import main
+
+    try:
+        ann.require_optimizer()
+    except PrecompError:
+        pass
+    else:
+        pytest.skip("precomp.optimize is available: the generations run for real")
+    status = main(["train", str(tmp_path), "-o", str(tmp_path / "m"), "--generations", "2"])
+    assert status == 2
+    assert "needs precomp.optimize (not available yet)" in capsys.readouterr().err
+    assert not (tmp_path / "m").exists()
+
+
+def test_validate_models_reports_table_2a(tmp_path):
+    from precomp.ident.validate import validate_models
+    from precomp.machine import load_machine
+
+    machine = load_machine("xy_linear_motor")
+    meta = _machine_meta(machine.preset)
+    runs = [_run(400, seed, meta=meta) for seed in range(3)]
+    ann.save_models(ann.train_models(runs, progress=False, epochs=1, seed=0, **NET), tmp_path, [])
+    report = validate_models(tmp_path, progress=False)
+    assert report["validation"]["lti"] is None  # no lti.json in the folder, no data given
+    assert set(report["parts"]) == {"letter_u", "letter_r", "letter_c", "letter_h", "airfoil"}
+    assert set(report["geometries_by_amax"]) == {"1", "3"}
+    for axis in ("x", "y"):
+        cell = report["geometries"]["ann"][axis]
+        assert np.isfinite(cell["mean_um"]) and cell["std_um"] > 0
+    assert report["geometries"] == report["geometries_by_amax"]["1"]
