@@ -36,9 +36,11 @@ def _table(result: dict) -> str:
         "Table II - feedforward gains (paper: exact 472.8 / 0.28; robust r 331.1 / 0.38 / 18.6 Hz, "
         "d 472.3 / 0.37 / 50.4 Hz; peak mu 0.689)",
         f"  exact inverse      w0 {ident['omega0_rad_s']:7.1f} rad/s  D0 {ident['damping']:.3f}",
-        f"  robust K_ff,r      w0 {tr_['omega0_rad_s']:7.1f} rad/s  D0 {tr_['damping']:.3f}  fc {tr_['fc_hz']:.1f} Hz",
+        f"  robust K_ff,r      w0 {tr_['omega0_rad_s']:7.1f} rad/s  D0 {tr_['damping']:.3f}  fc "
+        + (f"{tr_['fc_hz']:.1f} Hz" if tr_["fc_hz"] else "- (designed without F_c,r, as implemented)"),
         f"  robust K_ff,d      w0 {di_['omega0_rad_s']:7.1f} rad/s  D0 {di_['damping']:.3f}  fc {di_['fc_hz']:.1f} Hz",
-        f"  peak mu {result['mu_peak']:.3f} at {d['mu_peak_hz']:.1f} Hz",
+        f"  peak mu {result['mu_peak']:.3f} at {d['mu_peak_hz']:.2f} Hz; W_r corners (rad/s) "
+        + (", ".join(f"{c:.2f}" for c in d.get("w_r_corners_rad_s", [])) or "none (constant)"),
         "",
         "Table III - constant velocity (simulated | paper): mae um, max um, std(u) mm/s",
     ]

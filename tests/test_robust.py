@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -79,14 +80,15 @@ def test_closed_loop_matches_the_lft_of_eq_19_to_21() -> None:
         g0 = R.pt2(s, PAPER_LOOP.omega0, PAPER_LOOP.damping) / s
         kff = [s / R.pt2(s, g.omega0, g.damping) * R.lag3(s, g.tc_s) for g in (track, dist)]
         we, wu, wunc = w.w_e(np.array([s]))[0], w.w_u(np.array([s]))[0], w.w(np.array([s]))[0]
+        wr = w.reference(np.array([s]))[0]
         p = np.array(  # eq. (19): rows v_Δr, y_Δc, z_u, z_e, d0, r, y; columns d_Δr, u_Δc, w_v, w_d, w_r, u
             [
                 [0, 0, w.w_v, 0, 0, 0],
                 [0, 0, 0, 0, 0, wunc],
                 [0, 0, 0, 0, 0, wu],
-                [-we, -we * g0, 0, -we * w.w_d, we * w.w_r, -we * g0],
+                [-we, -we * g0, 0, -we * w.w_d, we * wr, -we * g0],
                 [0, 0, 0, w.w_d, 0, 0],
-                [0, 0, 0, 0, w.w_r, 0],
+                [0, 0, 0, 0, wr, 0],
                 [1, g0, 0, w.w_d, 0, g0],
             ],
             dtype=complex,
@@ -97,8 +99,26 @@ def test_closed_loop_matches_the_lft_of_eq_19_to_21() -> None:
         assert np.allclose(n[k], lft, rtol=1e-8, atol=1e-12)
 
 
+def test_reference_weight_bounds_a_derivative_limited_signal() -> None:
+    # |W_r(jω)| must stay below min(travel, v/ω, a/ω², j/ω³) and within 3 dB per corner of it
+    f = np.logspace(-3, 3, 400)
+    s = 2j * np.pi * f
+    om = np.abs(s)
+    for travel, v, a, j in ((0.36, 0.2, 2.0, 10.0), (0.36, 0.2, 2.0, 200.0)):
+        corners = R.reference_corners(travel, v, a, j)
+        assert len(corners) == 3 and list(corners) == sorted(corners)
+        w = replace(_weights(), w_r=travel, w_r_corners_rad_s=corners)
+        mag = np.abs(w.reference(s))
+        bound = np.minimum.reduce([np.full_like(om, travel), v / om, a / om**2, j / om**3])
+        assert np.all(mag <= bound * (1 + 1e-9))
+        assert np.all(mag >= bound / np.sqrt(2) ** 3)
+    # the S-curve of §V-D never reaches its acceleration limit (√(v j) < a): a double corner at √(j/v)
+    assert R.reference_corners(0.36, 0.2, 2.0, 10.0)[1:] == pytest.approx((np.sqrt(50.0),) * 2)
+    assert R.reference_corners(0.36, 0.2, 2.0, 200.0) == pytest.approx((0.2 / 0.36, 10.0, 100.0))
+
+
 def test_paper_gains_satisfy_robust_performance() -> None:
-    w = _weights()
+    w = replace(_weights(), w_r_corners_rad_s=())  # the paper's constant W_r
     f = np.logspace(-2, 3, 80)
     track = R.InverseGains(331.1, 0.38, 1 / (2 * np.pi * 18.6))
     dist = R.InverseGains(472.3, 0.37, 1 / (2 * np.pi * 50.4))
@@ -112,7 +132,8 @@ def test_synthesis_reaches_mu_below_one_and_round_trips(tmp_path) -> None:
     cfg = copy.deepcopy(R.load_config()["synthesis"])
     cfg.update({"n_coarse": 24, "n_fine": 60, "refinements": 0, "max_evaluations": 80, "time_budget_s": 60.0})
     cfg["start"] = {**cfg["start"], "track_fc_hz": 60.0, "dist_fc_hz": 60.0}  # a start with μ > 1
-    w = _weights()
+    cfg["tracking_lag"] = True  # the paper's problem: constant W_r, both lags designed
+    w = replace(_weights(), w_r_corners_rad_s=())
     start = R.InverseGains(472.8, cfg["start"]["track_damping"], 1 / (2 * np.pi * 60.0))
     mu_start = float(np.max(R.mu_curve(R.frequency_grid(cfg, fine=True), PAPER_LOOP, w, start, start)))
     design = R.synthesize(PAPER_LOOP, w, cfg)
@@ -146,3 +167,19 @@ def test_uncertainty_cover_raises_the_high_asymptote_only_when_needed() -> None:
         R.cover_uncertainty(f, lm, base)
     cover = R.cover_uncertainty(f, lm, base, high_candidates=(20.0, 50.0, 100.0))
     assert cover.m > 15.0 and np.all(np.abs(cover(2j * np.pi * f)) >= lm)
+
+
+def test_lag_free_tracking_design_with_a_shaped_reference_weight() -> None:
+    # With W_r shaped to the S-curve's spectrum the design needs no tracking lag (as implemented, §V-C): the
+    # synthesis keeps T_c,r = 0 and, the tracking channel per unit reference being the tie-break, finds the
+    # nominal inverse for tracking while the lag-free exact inverse in both channels is not robust.
+    cfg = copy.deepcopy(R.load_config()["synthesis"])
+    cfg.update({"n_coarse": 20, "n_fine": 60, "refinements": 0, "max_evaluations": 70, "time_budget_s": 30.0})
+    cfg["tracking_lag"] = False
+    w = _weights()
+    assert len(w.w_r_corners_rad_s) == 3
+    design = R.synthesize(PAPER_LOOP, w, cfg)
+    assert design.track.tc_s == 0.0 and design.dist.tc_s > 0.0
+    assert design.meta["tracking_lag"] is False
+    assert design.mu_peak < 1.0 < design.mu_nominal_exact
+    assert design.track.omega0 == pytest.approx(PAPER_LOOP.omega0, rel=0.05)

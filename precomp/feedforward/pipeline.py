@@ -124,14 +124,24 @@ def design(
     """
     cfg = config if config is not None else robust.load_config()
     weights = weights if weights is not None else robust.Weights.from_config(cfg["weights"])
+    synthesis = synthesis if synthesis is not None else cfg["synthesis"]
+    lagged = bool(synthesis.get("tracking_lag", True))
     if path is not None and Path(path).is_file():
         cached = robust.Design.load(path)
-        if cached.loop == loop and cached.weights == weights:
+        if cached.loop == loop and cached.weights == weights and cached.meta.get("tracking_lag", True) == lagged:
             return cached
-    result = robust.synthesize(loop, weights, synthesis if synthesis is not None else cfg["synthesis"], progress)
+    result = robust.synthesize(loop, weights, synthesis, progress)
     if path is not None:
         result.save(path)
     return result
+
+
+def nominal_weights(model: HybridModel, loop: robust.FeedDriveLoop, config: dict[str, Any]) -> robust.Weights:
+    """The nominal design's weights: as configured, or with W fitted to the measured l_m
+    (``[weights.uncertainty] fit_from_frf``)."""
+    if config["weights"]["uncertainty"].get("fit_from_frf", False):
+        return covering_weights(model, loop, config)
+    return robust.Weights.from_config(config["weights"])
 
 
 def covering_weights(model: HybridModel, loop: robust.FeedDriveLoop, config: dict[str, Any]) -> robust.Weights:
@@ -355,11 +365,17 @@ def reproduce(
     cache.mkdir(parents=True, exist_ok=True)
     model = identify(machine, seed, cache / "hybrid.json")
     loop = loop_of(model, machine)
-    nominal = design(loop, cache / "design.json", cfg, progress)
+    nominal = design(loop, cache / "design.json", cfg, progress, nominal_weights(model, loop, cfg))
     out: dict[str, Any] = {
         "mu_peak": nominal.mu_peak,
         "identified": {"omega0_rad_s": loop.omega0, "damping": loop.damping, "n_gp_points": int(model.gp.X.shape[0])},
-        "design": {"track": _gains(nominal.track), "dist": _gains(nominal.dist), "mu_peak_hz": nominal.mu_peak_hz},
+        "design": {
+            "track": _gains(nominal.track),
+            "dist": _gains(nominal.dist),
+            "mu_peak_hz": nominal.mu_peak_hz,
+            "w_r_corners_rad_s": list(nominal.weights.w_r_corners_rad_s),
+            "tracking_lag": bool(nominal.meta.get("tracking_lag", True)),
+        },
     }
     transient = compare_scurve(machine, model, nominal, seed, cfg)
     base = transient["baseline"]["mae_um"]

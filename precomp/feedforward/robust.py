@@ -81,9 +81,28 @@ class UncertaintyWeight:
         return ((s + self.omega_b * self.a ** (1 / n)) / (s / self.m ** (1 / n) + self.omega_b)) ** n
 
 
+def reference_corners(travel_m: float, v: float, a: float, j: float) -> tuple[float, float, float]:
+    """Corner frequencies (rad/s) of a reference bounded by |x| ≤ travel, |ẋ| ≤ v, |ẍ| ≤ a, |x⃛| ≤ j.
+
+    The largest amplitude a signal with these bounds can have at ω is about min(travel, v/ω, a/ω², j/ω³);
+    the corners are where consecutive bounds cross: v/travel, a/v, j/a. Where j/a < a/v the acceleration
+    bound is never reached (an S-curve then peaks at √(v j) < a) and the velocity bound hands over to the
+    jerk bound at √(j/v), a double corner.
+    """
+    w1, w2, w3 = v / travel_m, a / v, j / a
+    if w3 < w2:
+        w2 = w3 = math.sqrt(j / v)
+    return (float(w1), float(w2), float(w3))
+
+
 @dataclass(frozen=True)
 class Weights:
-    """All weights of the signal-based problem (Fig. 4): W_d, W_r, W_v (m), W_u, W_e and W."""
+    """All weights of the signal-based problem (Fig. 4): W_d, W_r, W_v (m), W_u, W_e and W.
+
+    ``w_r`` is W_r's low-frequency magnitude (m); ``w_r_corners_rad_s`` optionally shape it as
+    W_r(s) = w_r / Π (s/ω_c + 1), the expected spectrum of a derivative-bounded reference (§IV-C: the
+    weights "represent the known or expected frequency content of the signals"); empty: constant.
+    """
 
     w_d: float
     w_r: float
@@ -91,11 +110,29 @@ class Weights:
     w_u: FirstOrderWeight
     w_e: FirstOrderWeight
     w: UncertaintyWeight
+    w_r_corners_rad_s: tuple[float, ...] = ()
+
+    def reference(self, s: np.ndarray) -> np.ndarray:
+        """W_r(s) (m) on ``s``."""
+        out = np.full(np.shape(s), self.w_r, dtype=complex)
+        for wc in self.w_r_corners_rad_s:
+            out = out / (s / wc + 1.0)
+        return out
 
     @classmethod
     def from_config(cls, cfg: dict[str, Any]) -> Weights:
-        """From the ``[weights]`` table of ``feedforward.toml``."""
+        """From the ``[weights]`` table of ``feedforward.toml`` (``[weights.r]`` optional)."""
         u, e, unc = cfg["u"], cfg["e"], cfg["uncertainty"]
+        r = cfg.get("r", {"shape": "constant"})
+        shape = str(r.get("shape", "constant"))
+        if shape == "constant":
+            corners: tuple[float, ...] = ()
+        elif shape == "derivative_bounds":
+            corners = reference_corners(
+                float(cfg["w_r_m"]), float(r["velocity_m_s"]), float(r["acceleration_m_s2"]), float(r["jerk_m_s3"])
+            )
+        else:
+            raise PrecompError(f"[weights.r] shape must be 'constant' or 'derivative_bounds', not {shape!r}")
         return cls(
             w_d=float(cfg["w_d_m"]),
             w_r=float(cfg["w_r_m"]),
@@ -103,6 +140,7 @@ class Weights:
             w_u=FirstOrderWeight.from_coefficients(u["b1"], u["b0"], u["a0"]),
             w_e=FirstOrderWeight(float(e["peak"]), 2 * math.pi * float(e["bandwidth_hz"]), float(e["low_asymptote"])),
             w=UncertaintyWeight(int(unc["order"]), 2 * math.pi * float(unc["bandwidth_hz"]), unc["high"], unc["low"]),
+            w_r_corners_rad_s=corners,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -114,7 +152,7 @@ class Weights:
         """Inverse of :meth:`to_dict`."""
         return cls(
             d["w_d"], d["w_r"], d["w_v"], FirstOrderWeight(**d["w_u"]), FirstOrderWeight(**d["w_e"]),
-            UncertaintyWeight(**d["w"]),
+            UncertaintyWeight(**d["w"]), tuple(d.get("w_r_corners_rad_s", ())),
         )  # fmt: skip
 
 
@@ -165,8 +203,9 @@ def closed_loop_n(
 
     Rows: v_Δr, y_Δc, z_u, z_e; columns: d_Δr, u_Δc, w_v, w_d, w_r. With S = 1/(1 + G_0 K_pos),
     u = S[−K_pos d_Δr − K_pos G_0 u_Δc − (K_ff,d + K_pos) W_d w_d + (K_ff,r + K_pos) W_r w_r] and
-    e = r − y = S[−d_Δr − G_0 u_Δc − (1 − G_0 K_ff,d) W_d w_d + (1 − G_0 K_ff,r) W_r w_r].
-    Products with the integrator are formed without dividing by s (G_0 K_ff = G_m F_c / G_m,i).
+    e = r − y = S[−d_Δr − G_0 u_Δc − (1 − G_0 K_ff,d) W_d w_d + (1 − G_0 K_ff,r) W_r w_r]
+    (W_r = :meth:`Weights.reference`). Products with the integrator are formed without dividing by s
+    (G_0 K_ff = G_m F_c / G_m,i).
     """
     s = 2j * np.pi * np.asarray(f_hz, dtype=float)
     gm = loop.g_m(s)
@@ -180,12 +219,11 @@ def closed_loop_n(
     g0kff_d = gm * lag3(s, dist.tc_s) / pt2(s, dist.omega0, dist.damping)
     kp = loop.kpos
     zero = np.zeros_like(s)
+    w_r = weights.reference(s)
     u_row = np.stack(
-        [-kp * sens, -kp * sg0, zero, -sens * (kff_d + kp) * weights.w_d, sens * (kff_r + kp) * weights.w_r], axis=-1
+        [-kp * sens, -kp * sg0, zero, -sens * (kff_d + kp) * weights.w_d, sens * (kff_r + kp) * w_r], axis=-1
     )
-    e_row = np.stack(
-        [-sens, -sg0, zero, -sens * (1 - g0kff_d) * weights.w_d, sens * (1 - g0kff_r) * weights.w_r], axis=-1
-    )
+    e_row = np.stack([-sens, -sg0, zero, -sens * (1 - g0kff_d) * weights.w_d, sens * (1 - g0kff_r) * w_r], axis=-1)
     n = np.zeros((s.size, 4, 5), dtype=complex)
     n[:, 0, 2] = weights.w_v
     n[:, 1, :] = weights.w(s)[:, None] * u_row
@@ -343,16 +381,22 @@ class _Budget(Exception):
     """The synthesis ran out of its evaluation or time budget."""
 
 
-def _unpack(z: np.ndarray, bounds: dict[str, list[float]]) -> tuple[InverseGains, InverseGains]:
-    """Log-parameters (ω_r, D_r, f_c,r, ω_d, D_d, f_c,d) → gains, clipped to ``bounds``."""
+def _unpack(
+    z: np.ndarray, bounds: dict[str, list[float]], tracking_lag: bool = True
+) -> tuple[InverseGains, InverseGains]:
+    """Log-parameters (ω_r, D_r, f_c,r, ω_d, D_d, f_c,d) → gains, clipped to ``bounds``.
+
+    ``tracking_lag`` False: K_ff,r without F_c,r (T_c,r = 0, f_c,r ignored), as it is implemented (§V-C).
+    """
 
     def clip(v: float, key: str) -> float:
         lo, hi = bounds[key]
         return float(min(max(v, lo), hi))
 
     w_r, d_r, fc_r, w_d, d_d, fc_d = np.exp(z)
+    tc_r = 1 / (2 * math.pi * clip(fc_r, "fc_hz")) if tracking_lag else 0.0
     return (
-        InverseGains(clip(w_r, "omega0_rad_s"), clip(d_r, "damping"), 1 / (2 * math.pi * clip(fc_r, "fc_hz"))),
+        InverseGains(clip(w_r, "omega0_rad_s"), clip(d_r, "damping"), tc_r),
         InverseGains(clip(w_d, "omega0_rad_s"), clip(d_d, "damping"), 1 / (2 * math.pi * clip(fc_d, "fc_hz"))),
     )
 
@@ -365,8 +409,9 @@ def synthesize(
 ) -> Design:
     """Tune (ω_0,i, D_0,i, T_c,i), i = r, d, to minimise the peak μ of eq. (25) over the grid.
 
-    ``cfg`` is the ``[synthesis]`` table (defaults from ``feedforward.toml``): grids, start, bounds, and the
-    evaluation/time budget. Deterministic (no random starts).
+    ``cfg`` is the ``[synthesis]`` table (defaults from ``feedforward.toml``): grids, start, bounds, the
+    evaluation/time budget, and ``tracking_lag`` (default True; False designs K_ff,r without F_c,r, five free
+    parameters). Deterministic (no random starts).
     """
     from scipy.optimize import minimize
 
@@ -382,24 +427,34 @@ def synthesize(
     count = 0
     best: tuple[float, np.ndarray] = (math.inf, np.zeros(6))
     bar = _progress(progress, int(cfg["max_evaluations"]))
+    lagged = bool(cfg.get("tracking_lag", True))
+    free = np.array([0, 1, 2, 3, 4, 5] if lagged else [0, 1, 3, 4, 5])
 
-    def objective(z: np.ndarray, f: np.ndarray) -> float:
+    def full(zf: np.ndarray) -> np.ndarray:
+        out = z0.copy()
+        out[free] = zf
+        return out
+
+    def objective(zf: np.ndarray, f: np.ndarray) -> float:
         nonlocal count, best
         if count >= int(cfg["max_evaluations"]) or time.perf_counter() > deadline:
             raise _Budget
         count += 1
         if bar is not None:
             bar.update(1)
-        track, dist = _unpack(z, bounds)
+        z = full(zf)
+        track, dist = _unpack(z, bounds, lagged)
         n = closed_loop_n(f, loop, weights, track, dist)
         mu = mu_upper_bounds(n, FEEDFORWARD_BLOCKS)
         # Peak μ first. With the paper's weights the peak sits on the feedback path (r → K_pos → u) and hardly
-        # depends on the feedforward gains, so ties are broken by the nominal weighted error of both channels
-        # (the disturbance one scaled to the reference's size W_r): the best nominal design among robust ones.
-        nominal = np.mean(np.abs(n[:, 3, 4])) + np.mean(np.abs(n[:, 3, 3])) * weights.w_r / weights.w_d
+        # depends on the feedforward gains, so ties are broken by the nominal weighted error of both channels,
+        # each per unit of its input signal (W_r(s), W_d divided out): the best nominal design among robust
+        # ones. Dividing out a shaped W_r keeps the tie-break alive above its corners, where the gains act.
+        wr = weights.reference(2j * np.pi * f)
+        nominal = np.mean(np.abs(n[:, 3, 4] / wr)) + np.mean(np.abs(n[:, 3, 3])) / weights.w_d
         value = float(np.max(mu) + float(cfg["tie_break"]) * nominal)
         if value < best[0] and f is grid_now:
-            best = (value, z.copy())
+            best = (value, zf.copy())
         return value
 
     start = cfg["start"]
@@ -409,31 +464,32 @@ def synthesize(
             start["dist_omega0_factor"] * loop.omega0, start["dist_damping"], start["dist_fc_hz"],
         ]
     )  # fmt: skip
-    z = z0
+    zf = z0[free]
     grid_now = grid
     try:
         for _ in range(int(cfg["refinements"]) + 1):
-            best = (math.inf, z.copy())
+            best = (math.inf, zf.copy())
             res = minimize(
-                objective, z, args=(grid_now,), method="Nelder-Mead",
-                options={"xatol": 1e-4, "fatol": 1e-6, "initial_simplex": _simplex(z, float(cfg["simplex_step"]))},
+                objective, zf, args=(grid_now,), method="Nelder-Mead",
+                options={"xatol": 1e-4, "fatol": 1e-6, "initial_simplex": _simplex(zf, float(cfg["simplex_step"]))},
             )  # fmt: skip
-            z = res.x
-            track, dist = _unpack(z, bounds)
+            zf = res.x
+            track, dist = _unpack(full(zf), bounds, lagged)
             mu_fine = mu_curve(fine, loop, weights, track, dist)
             worst = fine[np.argsort(mu_fine)[-int(cfg["add_worst"]) :]]
             grid_now = np.unique(np.concatenate([grid_now, worst]))
     except _Budget:
-        z = best[1]
+        zf = best[1]
     finally:
         if bar is not None:
             bar.close()
-    track, dist = _unpack(z, bounds)
+    track, dist = _unpack(full(zf), bounds, lagged)
     mu_fine = mu_curve(fine, loop, weights, track, dist)
     k = int(np.argmax(mu_fine))
     return Design(
         track, dist, loop, weights, float(mu_fine[k]), float(fine[k]), mu_exact, count,
-        round(time.perf_counter() - t_start, 2), {"grid_hz": [float(fine[0]), float(fine[-1]), int(fine.size)]},
+        round(time.perf_counter() - t_start, 2),
+        {"grid_hz": [float(fine[0]), float(fine[-1]), int(fine.size)], "tracking_lag": lagged},
     )  # fmt: skip
 
 
