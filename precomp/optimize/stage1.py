@@ -1,0 +1,926 @@
+"""Stage 1: the minimum-time contouring problem on the LTI model (paper §4.1, eq. 5–8).
+
+The contour is sampled at N points Ξ_k equally spaced in arc length. Decision variables, per point k:
+the model state z_k and the input r_k; per interval k: the step Δτ_k ≥ 0 and the output's chord
+velocity v_k (lifted, v_k·Δτ_k = γ_{k+1} - γ_k, so |v| ≤ v_max are bounds and the acceleration limit
+|v_k - v_{k-1}| ≤ a_max·(Δτ_{k-1} + Δτ_k)/2 is linear). The output γ_k = C z_k + D r_k is written in the
+local frame of eq. (6–7) (rotation by the tangent angle α_k): its tangential component is zero and
+|normal| ≤ μ_k. The dynamics are RK4 of the continuous model with step Δτ_k (sub-steps, input linear
+inside the interval). Cost: Σ Δτ_k + the smoothness term of r (optimize.toml). CasADi Opti, vectorised
+MX (one mapped RK4 function over all intervals), IPOPT with the exact Hessian and MUMPS; variables are
+scaled to O(1) (positions in mm from the contour's centre, time in units of the typical step).
+
+All inputs and outputs are SI (m, s). ``solve_stage1`` solves the whole contour at once;
+``solve_stage1_receding`` solves overlapping windows one after the other (paper Fig. 12) for long parts.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from precomp.errors import PrecompError
+from precomp.optimize.timelaw import discrete_kinematics, kinematic_time_law
+
+if TYPE_CHECKING:
+    from precomp.geometry import Contour
+    from precomp.trajectory import Limits
+
+CONFIG_PATH = Path(__file__).with_name("optimize.toml")
+_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+Progress = Callable[[str], None]
+
+
+# --------------------------------------------------------------------------- configuration
+
+
+@dataclass(frozen=True)
+class Stage1Config:
+    """Stage-1 settings; defaults come from the ``[stage1]`` table of ``optimize.toml`` (documented there)."""
+
+    spacing_per_tolerance: float = 7.5
+    min_points: int = 50
+    max_points: int = 2500
+    rk4_substeps: int = 3
+    rk4_max_lambda_h: float = 1.5
+    dtau_growth: float = 2.0
+    dtau_growth_at_rest: float = 8.0
+    rest_intervals: int = 10
+    squaring_from: int = 24
+    smooth_weight_s: float = 0.05
+    end_at_rest: bool = True
+    guess_state: str = "simulate"
+    guess_smooth: float = 1e-4
+    retry_slower_than: float = 1.5
+    retry_guess_states: tuple[str, ...] = ("static", "inverse")
+    timelaw_margin: float = 0.02
+    max_iter: int = 1000
+    tol: float = 1e-6
+    acceptable_tol: float = 1e-4
+    linear_solver: str = "mumps"
+    print_level: int = 0
+    mu_strategy: str = "adaptive"
+    deviation_rtol: float = 1e-3
+    limit_margin: float = 1e-4
+    ipopt_extra: dict[str, Any] = field(default_factory=dict)
+    horizon_points: int = 400
+    overlap_points: int = 100
+    max_backtracks: int = 3
+
+
+def load_config(config: Stage1Config | dict[str, Any] | None = None) -> Stage1Config:
+    """The TOML defaults, updated with ``config`` (a :class:`Stage1Config` is returned as is)."""
+    if isinstance(config, Stage1Config):
+        return config
+    table = tomllib.loads(CONFIG_PATH.read_text(encoding="utf-8")).get("stage1", {})
+    merged = {**table, **(config or {})}
+    known = {f.name for f in fields(Stage1Config)}
+    unknown = sorted(set(merged) - known)
+    if unknown:
+        raise PrecompError(f"stage 1: unknown setting(s) {', '.join(unknown)} (see {CONFIG_PATH.name})")
+    if "retry_guess_states" in merged:
+        merged["retry_guess_states"] = tuple(merged["retry_guess_states"])
+    cfg = Stage1Config(**merged)
+    for state in (cfg.guess_state, *cfg.retry_guess_states):
+        if state not in ("inverse", "static", "simulate"):
+            raise PrecompError(f"stage 1: guess states are 'simulate', 'static' or 'inverse', got {state!r}")
+    if cfg.rk4_substeps < 1 or cfg.min_points < 3 or cfg.max_points < cfg.min_points:
+        raise PrecompError("stage 1: need rk4_substeps >= 1 and 3 <= min_points <= max_points")
+    return cfg
+
+
+# --------------------------------------------------------------------------- result
+
+
+@dataclass(frozen=True)
+class Stage1Result:
+    """Stage 1's solution at the N path points (SI).
+
+    ``s`` (N,) arc length m; ``dtau`` (N-1,) steps s; ``t`` (N,) times s; ``r`` (N, 2) model input m;
+    ``gamma`` (N, 2) predicted output m; ``deviation`` (N,) predicted signed normal error m (positive to
+    the left of the direction of travel); ``T_s`` total time s. ``status``/``iterations``/``solve_s``
+    are IPOPT's (summed over windows for the receding horizon), ``success`` whether IPOPT converged and
+    the predicted deviation is within μ. Also: ``xy`` (N, 2) the target points, ``z`` (N, n) model
+    states, ``velocity`` (N-1, 2) output chord velocities m/s, ``acceleration`` (N, 2) m/s² (the
+    discrete operators of :mod:`precomp.optimize.timelaw`), ``mu_m`` (N,) the tolerance,
+    ``model_error_m`` the largest difference between the RK4 prediction and the exact
+    (matrix-exponential) response to the same r, ``windows`` the number of solves, ``guess_T_s`` the
+    kinematic time law's duration, ``message`` a one-line summary.
+    """
+
+    s: np.ndarray
+    dtau: np.ndarray
+    t: np.ndarray
+    r: np.ndarray
+    gamma: np.ndarray
+    deviation: np.ndarray
+    T_s: float
+    status: str
+    iterations: int
+    solve_s: float
+    success: bool
+    xy: np.ndarray
+    z: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    mu_m: np.ndarray
+    model_error_m: float
+    windows: int = 1
+    guess_T_s: float = float("nan")
+    message: str = ""
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_points(self) -> int:
+        """Number of path points N."""
+        return int(self.s.shape[0])
+
+    @property
+    def max_deviation_m(self) -> float:
+        """Largest predicted |normal error| in m."""
+        return float(np.max(np.abs(self.deviation)))
+
+
+class Stage1Error(PrecompError):
+    """Stage 1 found no trajectory within the tolerance; ``result`` holds the best iterate (success=False)."""
+
+    def __init__(self, message: str, result: Stage1Result | None = None) -> None:
+        super().__init__(message)
+        self.result = result
+
+
+# --------------------------------------------------------------------------- model helpers
+
+
+def _model_arrays(lti: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, C, D) as float arrays, checked for shapes (n×n, n×2, 2×n, 2×2) and stability."""
+    A, B, C = (np.atleast_2d(np.asarray(getattr(lti, k), dtype=float)) for k in "ABC")
+    D = np.asarray(getattr(lti, "D", np.zeros((2, 2))), dtype=float).reshape(2, 2)
+    n = A.shape[0]
+    if A.shape != (n, n) or B.shape != (n, 2) or C.shape != (2, n):
+        raise PrecompError(f"stage 1: LTI model needs A n×n, B n×2, C 2×n; got {A.shape}, {B.shape}, {C.shape}")
+    if not np.all(np.isfinite(A)) or np.max(np.linalg.eigvals(A).real) >= 0:
+        raise PrecompError("stage 1: the LTI model must be a stable closed loop (all poles in the left half-plane)")
+    return A, B, C, D
+
+
+def simulate_foh(
+    A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, t: np.ndarray, r: np.ndarray, z0: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact response of ẋ = Az + Br, γ = Cz + Dr to r (N, 2) linear between the times t (N,) s, from z0.
+
+    Returns (z (N, n), γ (N, 2)); matrix exponentials of the first-order-hold augmented system.
+    """
+    n = A.shape[0]
+    m = B.shape[1]
+    h = np.diff(np.asarray(t, dtype=float))
+    from scipy.linalg import expm
+
+    big = np.zeros((n + 2 * m, n + 2 * m))
+    big[:n, :n] = A
+    big[:n, n : n + m] = B
+    big[n : n + m, n + m :] = np.eye(m)
+    E = expm(big[None, :, :] * h[:, None, None])
+    phi, g0, g1 = E[:, :n, :n], E[:, :n, n : n + m], E[:, :n, n + m :]
+    z = np.empty((len(t), n))
+    z[0] = z0
+    du = np.diff(r, axis=0) / h[:, None]
+    for k in range(len(h)):
+        z[k + 1] = phi[k] @ z[k] + g0[k] @ r[k] + g1[k] @ du[k]
+    return z, z @ C.T + r @ D.T
+
+
+def _rk4_function(A: np.ndarray, B: np.ndarray, substeps: int, squaring: bool = False) -> Any:
+    """CasADi function (z, r0, r1, h) -> z after one interval of length h, RK4 with ``substeps`` sub-steps.
+
+    The input is linear from r0 to r1 over the interval (first-order hold). With ``squaring`` (and an
+    even count) the same map is built by repeated squaring, see :func:`_rk4_squaring_function`.
+    """
+    import casadi as ca
+
+    n = A.shape[0]
+    z = ca.SX.sym("z", n)
+    r0 = ca.SX.sym("r0", 2)
+    r1 = ca.SX.sym("r1", 2)
+    h = ca.SX.sym("h")
+    Am, Bm = ca.DM(A), ca.DM(B)
+    if squaring and substeps % 2 == 0:
+        return _rk4_squaring_function(A, B, substeps, (z, r0, r1, h))
+    dt = h / substeps
+    x = z
+    for j in range(substeps):
+        ua = r0 + (r1 - r0) * (j / substeps)
+        um = r0 + (r1 - r0) * ((j + 0.5) / substeps)
+        ub = r0 + (r1 - r0) * ((j + 1) / substeps)
+        k1 = ca.mtimes(Am, x) + ca.mtimes(Bm, ua)
+        k2 = ca.mtimes(Am, x + 0.5 * dt * k1) + ca.mtimes(Bm, um)
+        k3 = ca.mtimes(Am, x + 0.5 * dt * k2) + ca.mtimes(Bm, um)
+        k4 = ca.mtimes(Am, x + dt * k3) + ca.mtimes(Bm, ub)
+        x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function(f"rk4_{substeps}", [z, r0, r1, h], [x])
+
+
+def _rk4_squaring_function(A: np.ndarray, B: np.ndarray, substeps: int, syms: tuple[Any, ...]) -> Any:
+    """RK4 with ``substeps`` = q·2^j sub-steps, evaluated as T4(M/substeps)^q squared j times.
+
+    In the interval's own time σ ∈ [0, 1], the state w = (z, u, δ) with u = r0 + δσ, δ = r1 - r0 obeys
+    w' = M w, M = [[hA, hB, 0], [0, 0, I], [0, 0, 0]]: autonomous and linear, so an RK4 step of size 1/m
+    is the Taylor polynomial T4(M/m), and m steps are its m-th power. For stiff models (many sub-steps)
+    this costs j matrix squarings instead of m RK4 stages, and keeps the expression (and its Hessian) small.
+    """
+    import casadi as ca
+
+    z, r0, r1, h = syms
+    n = A.shape[0]
+    q, j = substeps, 0
+    while q % 2 == 0:
+        q //= 2
+        j += 1
+    m = n + 4
+    M = ca.SX.zeros(m, m)
+    M[:n, :n] = h * ca.DM(A)
+    M[:n, n : n + 2] = h * ca.DM(B)
+    M[n : n + 2, n + 2 : n + 4] = ca.DM.eye(2)
+    X = M / substeps
+    eye = ca.DM.eye(m)
+    P = eye + ca.mtimes(X, eye + ca.mtimes(X / 2, eye + ca.mtimes(X / 3, eye + X / 4)))
+    E = P
+    for _ in range(q - 1):
+        E = ca.mtimes(E, P)
+    for _ in range(j):
+        E = ca.mtimes(E, E)
+    x = ca.mtimes(E[:n, :n], z) + ca.mtimes(E[:n, n : n + 2], r0) + ca.mtimes(E[:n, n + 2 : n + 4], r1 - r0)
+    return ca.Function(f"rk4sq_{substeps}", [z, r0, r1, h], [x])
+
+
+# --------------------------------------------------------------------------- problem data
+
+
+@dataclass(frozen=True)
+class _Scale:
+    """Variable scaling: r = c + L r̂, z = z_c + Sz ẑ, Δτ = T0 Δτ̂, v_i = v_max_i v̂_i."""
+
+    c: np.ndarray
+    L: float
+    z_c: np.ndarray
+    Sz: np.ndarray
+    T0: float
+
+
+@dataclass(frozen=True)
+class _Path:
+    """The sampled contour and everything fixed before the solve."""
+
+    s: np.ndarray
+    xy: np.ndarray
+    tan: np.ndarray
+    nrm: np.ndarray
+    mu: np.ndarray
+    spacing: float
+    a: np.ndarray
+    vmax: np.ndarray
+    r_box: np.ndarray | None  # (2, 2) workspace for r and γ, or None
+
+
+@dataclass
+class _Guess:
+    """Initial values (SI) for one solve."""
+
+    dtau: np.ndarray
+    r: np.ndarray
+    z: np.ndarray
+    v: np.ndarray
+
+
+@dataclass
+class _Boundary:
+    """How a window starts and ends. ``z0``/``r0`` None: start at rest; else fixed, with the previous
+    interval's velocity ``v_prev`` and step ``dtau_prev`` and the previous input ``r_prev``."""
+
+    z0: np.ndarray | None = None
+    r0: np.ndarray | None = None
+    v_prev: np.ndarray | None = None
+    dtau_prev: float = 0.0
+    r_prev: np.ndarray | None = None
+    end_at_rest: bool = True
+    min_last_dtau: float | None = None
+
+
+def _check_inputs(a_max: Any, v_max: Any, tol_m: float, limits: Limits | None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis a_max, v_max (SI), refused when not positive or above the machine's limits."""
+    a = np.broadcast_to(np.asarray(a_max, dtype=float), (2,)).copy()
+    v = np.broadcast_to(np.asarray(v_max, dtype=float), (2,)).copy()
+    if not (np.all(np.isfinite(a)) and np.all(a > 0)):
+        raise PrecompError(f"stage 1: a_max must be positive, got {a_max} m/s²")
+    if not (np.all(np.isfinite(v)) and np.all(v > 0)):
+        raise PrecompError(f"stage 1: v_max must be positive, got {v_max} m/s")
+    if not (math.isfinite(tol_m) and tol_m > 0):
+        raise PrecompError(f"stage 1: the tolerance must be positive, got {tol_m * 1e6:g} µm")
+    if limits is not None:
+        if np.any(a > limits.acceleration_m_s2 * (1 + 1e-12)):
+            raise PrecompError(
+                f"stage 1: a_max {a_max} m/s² exceeds the machine's acceleration limit "
+                f"{limits.acceleration_m_s2.tolist()} m/s²"
+            )
+        if np.any(v > limits.velocity_m_s * (1 + 1e-12)):
+            raise PrecompError(
+                f"stage 1: v_max {v_max} m/s exceeds the machine's velocity limit {limits.velocity_m_s.tolist()} m/s"
+            )
+    return a, v
+
+
+def n_points_for(length_m: float, tol_m: float, config: Stage1Config) -> int:
+    """N from the contour length and the tolerance: Δs = spacing_per_tolerance·μ, clamped to the limits."""
+    n = math.ceil(length_m / (config.spacing_per_tolerance * tol_m)) + 1
+    return int(min(max(n, config.min_points), config.max_points))
+
+
+def _sample_path(
+    contour: Contour, n_points: int, tol_m: float, a: np.ndarray, v: np.ndarray, limits: Limits | None
+) -> _Path:
+    """N points from s = 0 to s = length (the start point again: a closed contour is traced once)."""
+    length = float(contour.length)
+    samples = contour.sample(length / (n_points - 1))
+    if samples.s.shape[0] != n_points - 1:
+        raise PrecompError(f"stage 1: contour sampling gave {samples.s.shape[0]} points, expected {n_points - 1}")
+    s = np.append(samples.s, length)
+    xy = np.vstack([samples.xy, np.asarray(contour.at(length), dtype=float).reshape(1, 2)])
+    alpha = np.append(samples.alpha, samples.alpha[0])
+    tan = np.column_stack([np.cos(alpha), np.sin(alpha)])
+    nrm = np.column_stack([-tan[:, 1], tan[:, 0]])
+    box = None
+    if limits is not None:
+        box = np.asarray(limits.position_m, dtype=float)
+        if np.any(xy < box[:, 0]) or np.any(xy > box[:, 1]):
+            raise PrecompError("stage 1: the contour leaves the machine's workspace")
+    return _Path(s, xy, tan, nrm, np.full(n_points, tol_m), length / (n_points - 1), a, v, box)
+
+
+def _foh_matrices(A: np.ndarray, B: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact first-order-hold discretization per step h (K,): z+ = Φ z + P r_0 + Q r_1, as (K, ...) arrays."""
+    from scipy.linalg import expm
+
+    n, m = B.shape
+    big = np.zeros((n + 2 * m, n + 2 * m))
+    big[:n, :n] = A
+    big[:n, n : n + m] = B
+    big[n : n + m, n + m :] = np.eye(m)
+    E = expm(big[None, :, :] * h[:, None, None])
+    phi, g0, g1 = E[:, :n, :n], E[:, :n, n : n + m], E[:, :n, n + m :]
+    q = g1 / h[:, None, None]
+    return phi, g0 - q, q
+
+
+def _inverse_guess(
+    model: tuple[np.ndarray, ...], path: _Path, t: np.ndarray, scale: _Scale, cfg: Stage1Config
+) -> tuple[np.ndarray, np.ndarray]:
+    """States and inputs (SI) whose exact model output follows Ξ_k at the times t_k as closely as possible.
+
+    Equality-constrained least squares (sparse KKT, one solve): the FOH dynamics exactly, rest at the
+    start (and the end), minimise Σ‖γ_k - Ξ_k‖²/μ² + guess_smooth·Σ‖Δ²r_k/Δs‖²/ε² with ε = 0.01
+    (a turning of 0.01 per point costs as much as a μ of error). The model inverse the optimizer would
+    otherwise have to find from a lagging output, so IPOPT starts next to a feasible point.
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+
+    A, B, C, D = model
+    N = path.xy.shape[0]
+    n = A.shape[0]
+    Sz, L = scale.Sz, scale.L
+    A_s = (A * Sz[None, :]) / Sz[:, None]
+    B_s = L * B / Sz[:, None]
+    C_s = C * Sz[None, :] / L
+    g_off = (C @ scale.z_c + D @ scale.c - scale.c) / L
+    phi, P, Q = _foh_matrices(A_s, B_s, np.diff(t))
+    nz, nr = N * n, N * 2
+    sel0_z = sp.eye(n * (N - 1), nz, format="csr")
+    sel1_z = sp.eye(n * (N - 1), nz, k=n, format="csr")
+    sel0_r = sp.eye(2 * (N - 1), nr, format="csr")
+    sel1_r = sp.eye(2 * (N - 1), nr, k=2, format="csr")
+    dyn = sp.hstack(
+        [
+            sel1_z - sp.block_diag(list(phi), format="csr") @ sel0_z,
+            -(sp.block_diag(list(P), format="csr") @ sel0_r) - sp.block_diag(list(Q), format="csr") @ sel1_r,
+        ]
+    )
+    rest_rows = [0] + ([N - 1] if cfg.end_at_rest else [])
+    rest = []
+    for k in rest_rows:
+        ez = sp.csr_matrix((n, nz))
+        ez = sp.hstack([sp.csr_matrix((n, k * n)), sp.csr_matrix(A_s), sp.csr_matrix((n, (N - 1 - k) * n))])
+        er = sp.hstack([sp.csr_matrix((n, k * 2)), sp.csr_matrix(B_s), sp.csr_matrix((n, (N - 1 - k) * 2))])
+        rest.append(sp.hstack([ez, er]))
+    E = sp.vstack([dyn, *rest], format="csr")
+    w_track = L / path.mu.max()
+    track = sp.hstack([sp.kron(sp.eye(N), C_s), sp.kron(sp.eye(N), D)]) * w_track
+    y_track = ((path.xy - scale.c) / L - g_off).reshape(-1) * w_track
+    d2 = sp.diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(N - 2, N))
+    w_smooth = math.sqrt(cfg.guess_smooth) * (L / path.spacing) / 0.01
+    smooth = sp.hstack([sp.csr_matrix((2 * (N - 2), nz)), sp.kron(d2, sp.eye(2)) * w_smooth])
+    W = sp.vstack([track, smooth], format="csr")
+    y = np.concatenate([y_track, np.zeros(2 * (N - 2))])
+    H = (W.T @ W).tocsc()
+    kkt = sp.bmat([[H, E.T], [E, None]], format="csc")
+    rhs = np.concatenate([W.T @ y, np.zeros(E.shape[0])])
+    x = spsolve(kkt, rhs)
+    if not np.all(np.isfinite(x)):
+        raise PrecompError(
+            "stage 1: the model-inverse initial guess failed (singular system); use guess_state = 'simulate'"
+        )
+    z = x[:nz].reshape(N, n) * Sz + scale.z_c
+    r = x[nz : nz + nr].reshape(N, 2) * L + scale.c
+    return z, r
+
+
+def _initial_guess(path: _Path, model: tuple[np.ndarray, ...], cfg: Stage1Config) -> tuple[_Guess, _Scale]:
+    """Kinematic time law, r and z per ``cfg.guess_state``, and the variable scaling."""
+    A, B, C, D = model
+    law = kinematic_time_law(path.s, path.xy, path.a, path.vmax, margin=cfg.timelaw_margin)
+    G0 = D - C @ np.linalg.solve(A, B)
+    r = np.linalg.solve(G0, path.xy.T).T  # the output sits on Ξ at rest
+    z_sim, g_sim = simulate_foh(A, B, C, D, law.t, r, np.linalg.solve(A, -B @ r[0]))
+    lo, hi = path.xy.min(axis=0), path.xy.max(axis=0)
+    c = 0.5 * (lo + hi)
+    z_c = np.linalg.solve(A, -B @ c)
+    # state scale from the simulated response (the static guess has no velocity-like states)
+    zs = np.max(np.abs(z_sim - z_c), axis=0)
+    zs = np.maximum(zs, 1e-6 * max(float(zs.max()), 1e-12))
+    scale = _Scale(c=c, L=1e-3, z_c=z_c, Sz=zs, T0=float(np.median(law.dtau)))
+    if cfg.guess_state == "inverse":
+        z, r = _inverse_guess(model, path, law.t, scale, cfg)
+        gamma = z @ C.T + r @ D.T
+    elif cfg.guess_state == "simulate":
+        z, gamma = z_sim, g_sim
+    else:
+        z = np.linalg.solve(A, -B @ r.T).T
+        gamma = z @ C.T + r @ D.T
+    v = np.diff(gamma, axis=0) / law.dtau[:, None]
+    return _Guess(law.dtau, r, z, v), scale
+
+
+def _substep_groups(A: np.ndarray, dtau_guess: np.ndarray, cfg: Stage1Config) -> tuple[np.ndarray, np.ndarray]:
+    """Per interval: RK4 sub-steps (N-1,) and the upper bound of Δτ (N-1,) s that keeps h·ρ(A) bounded."""
+    rho = float(np.max(np.abs(np.linalg.eigvals(A))))
+    h_max = cfg.rk4_max_lambda_h / rho
+    base = cfg.rk4_substeps
+    growth = np.full(dtau_guess.shape, cfg.dtau_growth)
+    ends = min(cfg.rest_intervals, len(growth))
+    growth[:ends] = growth[-ends:] = max(cfg.dtau_growth, cfg.dtau_growth_at_rest)
+    need = np.ceil(growth * dtau_guess / h_max).astype(int)
+    # round the extra sub-steps up to base·2^j, so only a few distinct RK4 functions are built
+    steps = np.full(dtau_guess.shape, base)
+    more = need > base
+    if more.any():
+        steps[more] = base * 2 ** np.ceil(np.log2(need[more] / base)).astype(int)
+    return steps, steps * h_max
+
+
+# --------------------------------------------------------------------------- one NLP
+
+
+def _solve_nlp(
+    path: _Path,
+    idx: np.ndarray,
+    model: tuple[np.ndarray, ...],
+    scale: _Scale,
+    guess: _Guess,
+    bnd: _Boundary,
+    cfg: Stage1Config,
+    t_norm: float,
+    progress: Progress | None,
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Solve eq. (8) on the points ``idx`` (contiguous) of the path; returns SI arrays and IPOPT stats."""
+    import casadi as ca
+
+    A, B, C, D = model
+    M = len(idx)
+    n = A.shape[0]
+    L, T0 = scale.L, scale.T0
+    Sz = scale.Sz
+    A_h = T0 * (A * Sz[None, :]) / Sz[:, None]
+    B_h = T0 * L * B / Sz[:, None]
+    C_h = C * Sz[None, :] / L
+    g_off = (C @ scale.z_c + D @ scale.c - scale.c) / L
+    xi = (path.xy[idx] - scale.c) / L
+    tan, nrm, mu = path.tan[idx], path.nrm[idx], path.mu[idx]
+    dtau_g = guess.dtau[idx[:-1]]
+    steps, dtau_ub = _substep_groups(A, guess.dtau, cfg)
+    steps, dtau_ub = steps[idx[:-1]], dtau_ub[idx[:-1]]
+
+    opti = ca.Opti()
+    Z = opti.variable(n, M)
+    R = opti.variable(2, M)
+    DT = opti.variable(1, M - 1)
+    V = opti.variable(2, M - 1)
+
+    # dynamics (8b): one mapped RK4 function per sub-step count, over all its intervals at once
+    for ns in np.unique(steps):
+        cols = np.nonzero(steps == ns)[0]
+        f = _rk4_function(A_h, B_h, int(ns), squaring=ns >= cfg.squaring_from).map(len(cols))
+        if len(cols) == cols[-1] - cols[0] + 1:
+            sl = slice(int(cols[0]), int(cols[-1]) + 1)
+            sl1 = slice(int(cols[0]) + 1, int(cols[-1]) + 2)
+            opti.subject_to(f(Z[:, sl], R[:, sl], R[:, sl1], DT[:, sl]) - Z[:, sl1] == 0)
+        else:
+            cl = [int(c) for c in cols]
+            cl1 = [c + 1 for c in cl]
+            opti.subject_to(f(Z[:, cl], R[:, cl], R[:, cl1], DT[:, cl]) - Z[:, cl1] == 0)
+
+    # output (8c) in the local frame (8f-h): zero tangential, |normal| <= mu
+    G = ca.mtimes(ca.DM(C_h), Z) + ca.mtimes(ca.DM(D), R) + ca.repmat(ca.DM(g_off), 1, M)
+    E = G - ca.DM(xi.T)
+    w_t = ca.DM((tan * (L / mu)[:, None]).T)
+    w_n = ca.DM((nrm * (L / mu)[:, None]).T)
+    opti.subject_to(ca.sum1(w_t * E) == 0)
+    opti.subject_to(opti.bounded(-1, ca.vec(ca.sum1(w_n * E)), 1))
+
+    # lifted chord velocity: v_k Δτ_k = γ_{k+1} - γ_k, scaled by the spacing
+    vT = ca.DM((path.vmax * T0 / path.spacing).reshape(2, 1))
+    opti.subject_to(
+        ca.repmat(vT, 1, M - 1) * V * ca.repmat(DT, 2, 1) - (L / path.spacing) * (G[:, 1:] - G[:, :-1]) == 0
+    )
+    opti.subject_to(opti.bounded(-1, ca.vec(V), 1))  # (8i)
+
+    # acceleration (8j), linear: |v_k - v_{k-1}| <= a (Δτ_{k-1} + Δτ_k)/2, rest at the ends
+    K = ca.DM((path.vmax / (path.a * T0)).reshape(2, 1))
+    if M > 2:
+        dV = ca.repmat(K, 1, M - 2) * (V[:, 1:] - V[:, :-1])
+        half = ca.repmat(0.5 * (DT[:, :-1] + DT[:, 1:]), 2, 1)
+        opti.subject_to(ca.vec(dV - half) <= 0)
+        opti.subject_to(ca.vec(-dV - half) <= 0)
+    if bnd.z0 is None:
+        first = K * V[:, 0]
+        first_half = 0.5 * DT[0, 0]
+    else:
+        v_prev = ca.DM((bnd.v_prev / path.vmax).reshape(2, 1))
+        first = K * (V[:, 0] - v_prev)
+        first_half = 0.5 * (bnd.dtau_prev / T0 + DT[0, 0])
+    opti.subject_to(opti.bounded(-first_half, first, first_half))
+    if bnd.end_at_rest:
+        opti.subject_to(opti.bounded(-0.5 * DT[0, -1], K * V[:, -1], 0.5 * DT[0, -1]))
+        opti.subject_to(ca.mtimes(ca.DM(A_h), Z[:, -1]) + ca.mtimes(ca.DM(B_h), R[:, -1]) == 0)
+    if bnd.min_last_dtau is not None:
+        opti.subject_to(DT[0, -1] >= bnd.min_last_dtau / T0)
+
+    # start: at rest (steady state of r_0) or fixed to the previous window's point
+    if bnd.z0 is None:
+        opti.subject_to(ca.mtimes(ca.DM(A_h), Z[:, 0]) + ca.mtimes(ca.DM(B_h), R[:, 0]) == 0)
+    else:
+        opti.subject_to(Z[:, 0] == ca.DM((bnd.z0 - scale.z_c) / Sz))
+        opti.subject_to(R[:, 0] == ca.DM((bnd.r0 - scale.c) / L))
+
+    # time steps (8d), bounded above where RK4 would lose accuracy; workspace (8e) for r and γ
+    opti.subject_to(opti.bounded(0, ca.vec(DT), ca.DM(dtau_ub / T0)))
+    if path.r_box is not None:
+        lo = ca.DM(((path.r_box[:, 0] - scale.c) / L).reshape(2, 1))
+        hi = ca.DM(((path.r_box[:, 1] - scale.c) / L).reshape(2, 1))
+        opti.subject_to(opti.bounded(ca.vec(ca.repmat(lo, 1, M)), ca.vec(R), ca.vec(ca.repmat(hi, 1, M))))
+        opti.subject_to(opti.bounded(ca.vec(ca.repmat(lo, 1, M)), ca.vec(G), ca.vec(ca.repmat(hi, 1, M))))
+
+    # cost (8a): total time + input smoothness, normalised by the guess's duration
+    r_all = R
+    if bnd.r_prev is not None:
+        r_all = ca.horzcat(ca.DM((bnd.r_prev - scale.c) / L), R)
+    n_terms = max(int(r_all.shape[1]) - 2, 1)
+    d2 = (r_all[:, 2:] - 2 * r_all[:, 1:-1] + r_all[:, :-2]) * (L / path.spacing)
+    smooth = ca.sumsqr(d2) / n_terms
+    opti.minimize((T0 * ca.sum2(DT) + cfg.smooth_weight_s * smooth) / t_norm)
+
+    opti.set_initial(Z, ((guess.z[idx] - scale.z_c) / Sz).T)
+    opti.set_initial(R, ((guess.r[idx] - scale.c) / L).T)
+    opti.set_initial(DT, (np.minimum(dtau_g, dtau_ub) / T0).reshape(1, -1))
+    opti.set_initial(V, np.clip(guess.v[idx[:-1]] / path.vmax, -1, 1).T)
+
+    opts = {
+        "print_time": False,
+        "ipopt.print_level": cfg.print_level,
+        "ipopt.sb": "yes",
+        "ipopt.max_iter": cfg.max_iter,
+        "ipopt.tol": cfg.tol,
+        "ipopt.acceptable_tol": cfg.acceptable_tol,
+        "ipopt.linear_solver": cfg.linear_solver,
+        "ipopt.mu_strategy": cfg.mu_strategy,
+        "ipopt.hessian_approximation": "exact",
+        **{f"ipopt.{k}": v for k, v in cfg.ipopt_extra.items()},
+    }
+    opti.solver("ipopt", opts)
+    if progress is not None:
+        opti.callback(lambda i: progress(f"stage 1: IPOPT iteration {i}"))
+    t0 = time.perf_counter()
+    try:
+        sol = opti.solve()
+        value = sol.value
+    except RuntimeError:
+        value = opti.debug.value
+    seconds = time.perf_counter() - t0
+    stats = opti.stats()
+    z = (np.atleast_2d(value(Z)).reshape(n, M).T * Sz) + scale.z_c
+    r = np.atleast_2d(value(R)).reshape(2, M).T * L + scale.c
+    dtau = np.atleast_1d(value(DT)).reshape(-1) * T0
+    v = np.atleast_2d(value(V)).reshape(2, M - 1).T * path.vmax
+    info = {
+        "status": str(stats.get("return_status", "unknown")),
+        "iterations": int(stats.get("iter_count", 0)),
+        "solve_s": seconds,
+        "ipopt_success": bool(stats.get("success", False)) or stats.get("return_status") in _SUCCESS,
+    }
+    return {"z": z, "r": r, "dtau": dtau, "v": v}, info
+
+
+# --------------------------------------------------------------------------- result assembly
+
+
+def _assemble(
+    path: _Path,
+    model: tuple[np.ndarray, ...],
+    sol: dict[str, np.ndarray],
+    status: str,
+    iterations: int,
+    solve_s: float,
+    ipopt_ok: bool,
+    cfg: Stage1Config,
+    windows: int,
+    guess_T: float,
+) -> Stage1Result:
+    """Stage1Result from the SI solution arrays, with the exact-model check and the success decision."""
+    A, B, C, D = model
+    z, r, dtau = sol["z"], sol["r"], np.maximum(sol["dtau"], 0.0)
+    gamma = z @ C.T + r @ D.T
+    err = gamma - path.xy
+    deviation = np.sum(err * path.nrm, axis=1)
+    tangential = np.sum(err * path.tan, axis=1)
+    t = np.concatenate([[0.0], np.cumsum(dtau)])
+    positive = bool(np.all(dtau > 0))
+    if positive:
+        _, g_exact = simulate_foh(A, B, C, D, t, r, z[0])
+        model_error = float(np.max(np.hypot(*(g_exact - gamma).T)))
+    else:
+        g_exact, model_error = gamma, float("nan")
+    within = bool(np.all(np.abs(deviation) <= path.mu * (1 + cfg.deviation_rtol)))
+    flat = bool(np.all(np.abs(tangential) <= path.mu * cfg.deviation_rtol + 1e-9))
+    success = ipopt_ok and within and flat and positive and bool(np.all(np.isfinite(r)))
+    if not success:
+        # an unconverged iterate need not satisfy the dynamics: report what the model does with its r
+        gamma = g_exact
+        deviation = np.sum((gamma - path.xy) * path.nrm, axis=1)
+    if positive:
+        vel, acc = discrete_kinematics(gamma, dtau)
+    else:
+        vel = np.full((len(dtau), 2), np.nan)
+        acc = np.full((len(t), 2), np.nan)
+    mu_um = float(path.mu.max()) * 1e6
+    message = (
+        f"stage 1 {'solved' if success else 'FAILED'} ({status}, {iterations} iterations, {solve_s:.2f} s): "
+        f"T = {t[-1]:.4f} s, N = {len(t)}, max predicted deviation {np.max(np.abs(deviation)) * 1e6:.2f} µm "
+        f"(tolerance {mu_um:g} µm)"
+    )
+    return Stage1Result(
+        s=path.s.copy(),
+        dtau=dtau,
+        t=t,
+        r=r,
+        gamma=gamma,
+        deviation=deviation,
+        T_s=float(t[-1]),
+        status=status,
+        iterations=iterations,
+        solve_s=solve_s,
+        success=success,
+        xy=path.xy.copy(),
+        z=z,
+        velocity=vel,
+        acceleration=acc,
+        mu_m=path.mu.copy(),
+        model_error_m=model_error,
+        windows=windows,
+        guess_T_s=guess_T,
+        message=message,
+        meta={"a_max_m_s2": path.a.tolist(), "v_max_m_s": path.vmax.tolist(), "spacing_m": path.spacing},
+    )
+
+
+def _raise_if_failed(result: Stage1Result) -> Stage1Result:
+    """Return a successful result; otherwise raise :class:`Stage1Error` carrying it."""
+    if result.success:
+        return result
+    if result.status in ("Infeasible_Problem_Detected", "Restoration_Failed", "Local_Infeasibility"):
+        why = "no trajectory of the LTI model meets the tolerance (IPOPT: problem infeasible); widen --tol-um"
+    elif result.status in _SUCCESS:
+        why = "the solution leaves the tolerance band"
+    else:
+        why = f"IPOPT stopped with {result.status}"
+    raise Stage1Error(
+        f"stage 1: {why}; best iterate: max predicted normal deviation {result.max_deviation_m * 1e6:.1f} µm "
+        f"for {result.mu_m.max() * 1e6:g} µm, T = {result.T_s:.4f} s",
+        replace(result, success=False),
+    )
+
+
+def _setup(
+    lti: Any,
+    contour: Contour,
+    a_max: Any,
+    v_max: Any,
+    tol_m: float,
+    limits: Limits | None,
+    n_points: int | None,
+    config: Stage1Config | dict[str, Any] | None,
+) -> tuple[Stage1Config, tuple[np.ndarray, ...], _Path, _Guess, _Scale]:
+    """Validated inputs, sampled path, initial guess and scaling, shared by both solvers."""
+    cfg = load_config(config)
+    model = _model_arrays(lti)
+    a, v = _check_inputs(a_max, v_max, tol_m, limits)
+    a, v = a * (1 - cfg.limit_margin), v * (1 - cfg.limit_margin)
+    if n_points is None:
+        n_points = n_points_for(float(contour.length), tol_m, cfg)
+    if int(n_points) < 3:
+        raise PrecompError(f"stage 1: need at least 3 points, got {n_points}")
+    path = _sample_path(contour, int(n_points), tol_m, a, v, limits)
+    guess, scale = _initial_guess(path, model, cfg)
+    return cfg, model, path, guess, scale
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def solve_stage1(
+    lti: Any,
+    contour: Contour,
+    a_max: float,
+    v_max: float,
+    tol_m: float = 20e-6,
+    limits: Limits | None = None,
+    n_points: int | None = None,
+    config: Stage1Config | dict[str, Any] | None = None,
+    progress: Progress | None = None,
+) -> Stage1Result:
+    """Minimum-time trajectory of the LTI model ``lti`` (continuous A, B, C, D; SI) along ``contour``.
+
+    ``a_max`` (m/s²) and ``v_max`` (m/s) bound the output per axis (scalars or per axis); they must not
+    exceed ``limits`` (the machine's), whose workspace also bounds r and γ. ``tol_m`` is μ (m). ``n_points``
+    overrides N (default from the length and μ, see optimize.toml). ``progress`` receives one-line
+    status strings (per IPOPT iteration). Raises :class:`Stage1Error` (a PrecompError) when no trajectory
+    within the tolerance is found; its ``result`` holds the best iterate flagged ``success=False``.
+    """
+    cfg, model, path, guess, scale = _setup(lti, contour, a_max, v_max, tol_m, limits, n_points, config)
+    idx = np.arange(path.s.shape[0])
+    guess_T = float(np.sum(guess.dtau))
+    best: Stage1Result | None = None
+    for attempt, state in enumerate((cfg.guess_state, *cfg.retry_guess_states)):
+        if attempt > 0:
+            if progress is not None:
+                progress(f"stage 1: {best.message}; retrying from the {state!r} initial guess")
+            guess, _ = _initial_guess(path, model, replace(cfg, guess_state=state))
+        sol, info = _solve_nlp(
+            path, idx, model, scale, guess, _Boundary(end_at_rest=cfg.end_at_rest), cfg, guess_T, progress
+        )
+        result = _assemble(
+            path,
+            model,
+            sol,
+            info["status"],
+            info["iterations"],
+            info["solve_s"],
+            info["ipopt_success"],
+            cfg,
+            1,
+            guess_T,
+        )
+        if best is not None:  # keep the better of the attempts, with the solve effort of all of them
+            effort = {"iterations": best.iterations + result.iterations, "solve_s": best.solve_s + result.solve_s}
+            better = result if (result.success, -result.T_s) > (best.success, -best.T_s) else best
+            result = replace(better, **effort, meta={**better.meta, "attempts": attempt + 1})
+        best = result
+        # IPOPT finds local optima: one far slower than the kinematic law is worth another start, and so is
+        # running out of iterations (an infeasible problem is not: it would only fail again, slowly)
+        slow = best.success and best.T_s > cfg.retry_slower_than * guess_T
+        if not (slow or (not best.success and best.status == "Maximum_Iterations_Exceeded")):
+            break
+    assert best is not None
+    if progress is not None:
+        progress(best.message)
+    return _raise_if_failed(best)
+
+
+def _window_guess(
+    model: tuple[np.ndarray, ...], guess: _Guess, prev: tuple[int, dict[str, np.ndarray]], k1: int
+) -> _Guess:
+    """A window's initial guess: the previous window's solution where they overlap, then the model's
+    response to the global guess's input from there (so the guess obeys the dynamics throughout)."""
+    A, B, C, D = model
+    p0, sol = prev
+    p1 = p0 + sol["r"].shape[0] - 1
+    g = _Guess(guess.dtau.copy(), guess.r.copy(), guess.z.copy(), guess.v.copy())
+    g.z[p0 : p1 + 1], g.r[p0 : p1 + 1] = sol["z"], sol["r"]
+    g.dtau[p0:p1], g.v[p0:p1] = np.maximum(sol["dtau"], 1e-12), sol["v"]
+    if k1 > p1:
+        t = np.concatenate([[0.0], np.cumsum(g.dtau[p1:k1])])
+        zs, gs = simulate_foh(A, B, C, D, t, g.r[p1 : k1 + 1], g.z[p1])
+        g.z[p1 : k1 + 1] = zs
+        g.v[p1:k1] = np.diff(gs, axis=0) / g.dtau[p1:k1, None]
+    return g
+
+
+def solve_stage1_receding(
+    lti: Any,
+    contour: Contour,
+    a_max: float,
+    v_max: float,
+    tol_m: float = 20e-6,
+    limits: Limits | None = None,
+    n_points: int | None = None,
+    config: Stage1Config | dict[str, Any] | None = None,
+    progress: Progress | None = None,
+    horizon_points: int | None = None,
+    overlap: int | None = None,
+) -> Stage1Result:
+    """Stage 1 solved over windows of ``horizon_points`` points, consecutive windows sharing ``overlap``.
+
+    Each window starts from the state, input and velocity the previous one reached at its first point
+    (fixed), and keeps its first ``horizon_points - overlap`` points; the overlap lets a window see what
+    follows before committing. A window that does not reach the end may not leave its last interval
+    faster than the kinematic time law allows there, so the next window can always brake (kinematically).
+    A window that fails is solved again together with the previous one (from that one's start; at most
+    ``max_backtracks`` times), since the state committed before may leave no feasible way on.
+    Same arguments and result as :func:`solve_stage1` (``windows``: solves made; IPOPT figures summed).
+    """
+    cfg, model, path, guess, scale = _setup(lti, contour, a_max, v_max, tol_m, limits, n_points, config)
+    H = int(horizon_points if horizon_points is not None else cfg.horizon_points)
+    ov = int(overlap if overlap is not None else cfg.overlap_points)
+    if H < 4 or not (0 <= ov <= H - 3):
+        raise PrecompError(f"stage 1: receding horizon needs horizon >= 4 and 0 <= overlap <= horizon - 3 ({H}, {ov})")
+    N = path.s.shape[0]
+    n = model[0].shape[0]
+    z = np.zeros((N, n))
+    r = np.zeros((N, 2))
+    dtau = np.zeros(N - 1)
+    v = np.zeros((N - 1, 2))
+    guess_T = float(np.sum(guess.dtau))
+    statuses: list[str] = []
+    iterations, seconds, windows, backtracks = 0, 0.0, 0, 0
+    ok = True
+    starts: list[int] = []  # first points of the committed windows
+    k0, span = 0, H
+    prev: tuple[int, dict[str, np.ndarray]] | None = None
+    while True:
+        k1 = min(k0 + span - 1, N - 1)
+        last = k1 == N - 1
+        idx = np.arange(k0, k1 + 1)
+        if k0 == 0:
+            bnd = _Boundary(end_at_rest=cfg.end_at_rest and last)
+        else:
+            bnd = _Boundary(
+                z0=z[k0],
+                r0=r[k0],
+                v_prev=v[k0 - 1],
+                dtau_prev=float(dtau[k0 - 1]),
+                r_prev=r[k0 - 1],
+                end_at_rest=cfg.end_at_rest and last,
+            )
+        if not last:
+            bnd.min_last_dtau = float(guess.dtau[k1 - 1])
+        window_guess = guess if prev is None else _window_guess(model, guess, prev, k1)
+        t_norm = float(np.sum(guess.dtau[k0:k1]))
+        sol, info = _solve_nlp(path, idx, model, scale, window_guess, bnd, cfg, t_norm, None)
+        windows += 1
+        iterations += info["iterations"]
+        seconds += info["solve_s"]
+        if progress is not None:
+            progress(f"stage 1: window {windows} (points {k0}-{k1} of {N - 1}): {info['status']}")
+        if not info["ipopt_success"] and starts and backtracks < cfg.max_backtracks:
+            # the committed state may leave no way on (it was chosen without seeing this far):
+            # solve again from the previous window's start, over both windows
+            backtracks += 1
+            k0 = starts.pop()
+            span, prev = k1 - k0 + 1, None
+            continue
+        statuses.append(info["status"])
+        ok = ok and info["ipopt_success"]
+        keep = len(idx) if last or not info["ipopt_success"] else len(idx) - ov
+        prev = (k0, sol)
+        starts.append(k0)
+        sl = slice(k0, k0 + keep)
+        z[sl], r[sl] = sol["z"][:keep], sol["r"][:keep]
+        dtau[k0 : k0 + keep - 1] = sol["dtau"][: keep - 1]
+        v[k0 : k0 + keep - 1] = sol["v"][: keep - 1]
+        if last or not info["ipopt_success"]:
+            if not last:  # flagged: the rest is the initial guess
+                z[k0 + keep :], r[k0 + keep :] = guess.z[k0 + keep :], guess.r[k0 + keep :]
+                dtau[k0 + keep - 1 :] = guess.dtau[k0 + keep - 1 :]
+            break
+        k0, span = k0 + keep - 1, H
+    status = next((s for s in statuses if s not in _SUCCESS), statuses[-1])
+    sol_all = {"z": z, "r": r, "dtau": dtau, "v": v}
+    result = _assemble(path, model, sol_all, status, iterations, seconds, ok, cfg, windows, guess_T)
+    if progress is not None:
+        progress(result.message)
+    return _raise_if_failed(result)

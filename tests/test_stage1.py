@@ -1,0 +1,278 @@
+"""Stage 1 (minimum-time contouring on the LTI model) and the kinematic time law.
+
+A toy closed loop (per axis a 2nd-order loop, 20/25 Hz, ζ = 0.7, DC gain 1) stands in for the
+identified model; a rounded square (10 mm, corner radius 1.5 mm) for a part.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from precomp.errors import PrecompError  # noqa: E402
+from precomp.geometry import Contour  # noqa: E402
+from precomp.metrics import deviation  # noqa: E402
+from precomp.optimize.stage1 import (  # noqa: E402
+    Stage1Error,
+    load_config,
+    n_points_for,
+    simulate_foh,
+    solve_stage1,
+    solve_stage1_receding,
+)
+from precomp.optimize.timelaw import discrete_kinematics, kinematic_time_law, resample  # noqa: E402
+from precomp.trajectory import Limits  # noqa: E402
+
+MU = 20e-6
+
+
+@dataclass
+class ToyLTI:
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+
+
+def toy_lti(f_hz: tuple[float, float] = (20.0, 25.0), zeta: float = 0.7, dc: float = 1.0) -> ToyLTI:
+    """Two decoupled 2nd-order closed loops, states (x, ẋ, y, ẏ), SI."""
+    A = np.zeros((4, 4))
+    B = np.zeros((4, 2))
+    C = np.zeros((2, 4))
+    for i, f in enumerate(f_hz):
+        w = 2 * np.pi * f
+        A[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = [[0.0, 1.0], [-w * w, -2 * zeta * w]]
+        B[2 * i + 1, i] = w * w * dc
+        C[i, 2 * i] = 1.0
+    return ToyLTI(A, B, C, np.zeros((2, 2)))
+
+
+def rounded_square(side: float = 0.01, rc: float = 0.0015, per_corner: int = 60) -> Contour:
+    """Counter-clockwise rounded square centred at the origin, in m."""
+    h = side / 2 - rc
+    pts = []
+    for cx, cy, a0 in ((h, -h, -np.pi / 2), (h, h, 0.0), (-h, h, np.pi / 2), (-h, -h, np.pi)):
+        th = np.linspace(a0, a0 + np.pi / 2, per_corner)
+        pts.append(np.column_stack([cx + rc * np.cos(th), cy + rc * np.sin(th)]))
+    return Contour(np.vstack(pts), name="rounded_square")
+
+
+@pytest.fixture(scope="module")
+def square() -> Contour:
+    return rounded_square()
+
+
+@pytest.fixture(scope="module")
+def solved(square: Contour):
+    return solve_stage1(toy_lti(), square, a_max=1.0, v_max=1.5, tol_m=MU)
+
+
+def fine_output(res, lti: ToyLTI, sub: int = 8) -> np.ndarray:
+    """Exact model output for the stage-1 input, linear between the points, at ``sub`` times the resolution."""
+    n = res.n_points
+    tf = np.interp(np.arange((n - 1) * sub + 1) / sub, np.arange(n), res.t)
+    rf = np.column_stack([np.interp(tf, res.t, res.r[:, i]) for i in range(2)])
+    _, g = simulate_foh(lti.A, lti.B, lti.C, lti.D, tf, rf, res.z[0])
+    return g
+
+
+# --------------------------------------------------------------------------- time law
+
+
+def test_time_law_straight_line_is_bang_bang() -> None:
+    """Rest to rest along x over 10 mm: the fastest law is 2·sqrt(ℓ/a), and the discrete limits hold."""
+    length, a = 0.01, 2.0
+    s = np.linspace(0.0, length, 401)
+    xy = np.column_stack([s, np.zeros_like(s)])
+    law = kinematic_time_law(s, xy, a_max=a, v_max=1.5)
+    v, acc = discrete_kinematics(xy, law.dtau)
+    assert np.all(np.abs(acc) <= a * (1 + 1e-9))
+    assert np.all(np.abs(v) <= 1.5)
+    ideal = 2.0 * np.sqrt(length / a)
+    assert ideal <= law.total_s <= 1.05 * ideal
+    assert law.speed[0] == 0.0 and law.speed[-1] == 0.0
+
+
+def test_time_law_velocity_limit_binds() -> None:
+    """A long line with a low v_max cruises at v_max: T ≈ ℓ/v + v/a."""
+    length, a, vmax = 0.1, 5.0, 0.1
+    s = np.linspace(0.0, length, 801)
+    xy = np.column_stack([s, np.zeros_like(s)])
+    law = kinematic_time_law(s, xy, a_max=a, v_max=vmax)
+    v, _ = discrete_kinematics(xy, law.dtau)
+    assert np.max(np.abs(v)) <= vmax
+    assert np.max(np.abs(v)) > 0.95 * vmax
+    ideal = length / vmax + vmax / a
+    assert ideal <= law.total_s <= 1.05 * ideal
+
+
+def test_time_law_is_feasible_on_a_curved_contour(square: Contour) -> None:
+    """The initial guess: within the component-wise limits with the discrete operators stage 1 uses."""
+    s = np.linspace(0.0, square.length, 300)
+    xy = square.at(s)
+    for a, vmax in ((1.0, 1.5), (3.0, 0.05)):
+        law = kinematic_time_law(s, xy, a_max=a, v_max=vmax)
+        v, acc = discrete_kinematics(xy, law.dtau)
+        assert np.all(law.dtau > 0)
+        assert np.max(np.abs(acc)) <= a * (1 + 1e-9)
+        assert np.max(np.abs(v)) <= vmax * (1 + 1e-9)
+        # not absurdly slow: curvature-limited speed sqrt(a·R) somewhere reached
+        assert np.max(np.hypot(*v.T)) > 0.5 * min(np.sqrt(a * 0.0015), vmax)
+
+
+def test_time_law_rejects_bad_limits(square: Contour) -> None:
+    s = np.linspace(0.0, square.length, 50)
+    with pytest.raises(PrecompError, match="a_max"):
+        kinematic_time_law(s, square.at(s), a_max=0.0, v_max=1.0)
+
+
+# --------------------------------------------------------------------------- stage 1
+
+
+def test_stage1_respects_the_tolerance(solved, square: Contour) -> None:
+    res = solved
+    cfg = load_config()
+    assert res.success and res.status == "Solve_Succeeded"
+    assert res.n_points == n_points_for(square.length, MU, cfg)
+    assert res.s[0] == 0.0 and res.s[-1] == pytest.approx(square.length)
+    assert np.allclose(res.t, np.concatenate([[0.0], np.cumsum(res.dtau)]))
+    assert res.T_s == pytest.approx(res.t[-1])
+    # predicted error at the points, and the exact model between them
+    assert np.max(np.abs(res.deviation)) <= MU * (1 + 1e-3)
+    assert res.model_error_m < 1e-6
+    lti = toy_lti()
+    g = fine_output(res, lti)
+    assert np.max(deviation(g, [square])) <= MU * 1.05
+    # the tolerance is used (the time-optimal solution sits on the band somewhere)
+    assert np.max(np.abs(res.deviation)) > 0.9 * MU
+
+
+def test_stage1_starts_and_ends_at_rest(solved) -> None:
+    lti = toy_lti()
+    for k in (0, -1):
+        zdot = lti.A @ solved.z[k] + lti.B @ solved.r[k]
+        assert np.max(np.abs(zdot)) < 1e-6 * np.max(np.abs(lti.B @ solved.r[k]))
+    # the gamma at the first/last point is on the contour's start
+    assert np.allclose(solved.gamma[0], solved.xy[0], atol=MU)
+    assert np.allclose(solved.gamma[-1], solved.xy[0], atol=MU)
+
+
+def test_stage1_output_respects_velocity_and_acceleration(square: Contour) -> None:
+    lti = toy_lti()
+    a_max, v_max = 2.0, 0.06
+    res = solve_stage1(lti, square, a_max=a_max, v_max=v_max, tol_m=MU, n_points=160)
+    _, g = simulate_foh(lti.A, lti.B, lti.C, lti.D, res.t, res.r, res.z[0])
+    v, acc = discrete_kinematics(g, res.dtau)
+    assert np.max(np.abs(v)) <= v_max * (1 + 1e-6)
+    assert np.max(np.abs(acc)) <= a_max * (1 + 1e-6)
+    assert np.max(np.abs(v)) > 0.99 * v_max  # the velocity limit is active
+    assert np.max(np.abs(acc)) > 0.99 * a_max
+
+
+def test_stage1_time_decreases_with_a_max(square: Contour) -> None:
+    lti = toy_lti()
+    times = [solve_stage1(lti, square, a_max=a, v_max=1.5, tol_m=MU, n_points=160).T_s for a in (0.5, 1.0, 3.0)]
+    assert times[0] > times[1] > times[2]
+    # and it beats or matches its own kinematic initial guess
+    res = solve_stage1(lti, square, a_max=1.0, v_max=1.5, tol_m=MU, n_points=160)
+    assert res.T_s <= res.guess_T_s * (1 + 1e-6)
+
+
+def test_stage1_infeasible_tolerance_raises_with_best_iterate(square: Contour) -> None:
+    """DC gain 0.98 and a workspace 50 µm beyond the contour: at rest at x = 5 mm the output sits ≥ 50 µm
+    inside it, so μ = 20 µm is infeasible (and μ = 300 µm is not)."""
+    lti = toy_lti(dc=0.98)
+    limits = Limits.from_values([-0.00505, 0.00505], 1.5, 40.0)
+    with pytest.raises(PrecompError, match="tolerance") as info:
+        solve_stage1(lti, square, a_max=1.0, v_max=1.5, tol_m=MU, limits=limits, n_points=80)
+    err = info.value
+    assert isinstance(err, Stage1Error)
+    best = err.result
+    assert best is not None and not best.success
+    assert best.r.shape == (80, 2) and best.t.shape == (80,)
+    assert np.max(np.abs(best.deviation)) > MU
+    ok = solve_stage1(lti, square, a_max=1.0, v_max=1.5, tol_m=300e-6, limits=limits, n_points=80)
+    assert ok.success
+    assert np.all(ok.r >= -0.00505 - 1e-9) and np.all(ok.r <= 0.00505 + 1e-9)
+
+
+def test_stage1_refuses_limits_above_the_machine(square: Contour) -> None:
+    limits = Limits.from_values([-0.19, 0.19], 1.5, 40.0)
+    with pytest.raises(PrecompError, match="acceleration limit"):
+        solve_stage1(toy_lti(), square, a_max=50.0, v_max=1.0, limits=limits)
+    with pytest.raises(PrecompError, match="velocity limit"):
+        solve_stage1(toy_lti(), square, a_max=1.0, v_max=2.0, limits=limits)
+    with pytest.raises(PrecompError, match="tolerance"):
+        solve_stage1(toy_lti(), square, a_max=1.0, v_max=1.0, tol_m=0.0)
+    with pytest.raises(PrecompError, match="unknown setting"):
+        solve_stage1(toy_lti(), square, a_max=1.0, v_max=1.0, config={"no_such_option": 1})
+
+
+def test_stage1_receding_horizon_close_to_one_shot(square: Contour) -> None:
+    lti = toy_lti()
+    n = 200
+    one = solve_stage1(lti, square, a_max=1.0, v_max=1.5, tol_m=MU, n_points=n)
+    messages: list[str] = []
+    rh = solve_stage1_receding(
+        lti,
+        square,
+        a_max=1.0,
+        v_max=1.5,
+        tol_m=MU,
+        n_points=n,
+        horizon_points=90,
+        overlap=30,
+        progress=messages.append,
+    )
+    assert rh.success and rh.windows >= 3
+    assert sum("window" in m for m in messages) == rh.windows
+    assert abs(rh.T_s - one.T_s) <= 0.05 * one.T_s
+    # the stitched trajectory is one consistent trajectory of the model
+    assert rh.model_error_m < 1e-6
+    assert np.max(np.abs(rh.deviation)) <= MU * (1 + 1e-3)
+    v, acc = discrete_kinematics(rh.gamma, rh.dtau)
+    assert np.max(np.abs(acc)) <= 1.0 * (1 + 1e-6)
+    assert np.max(np.abs(v)) <= 1.5
+
+
+def test_resample_follows_the_time_law(solved, square: Contour) -> None:
+    t, s = resample(solved, square, rate_hz=400.0)
+    assert t[0] == 0.0 and np.allclose(np.diff(t), 1 / 400.0)
+    assert t[-1] >= solved.T_s and t[-1] - solved.T_s < 1 / 400.0
+    assert s[0] == 0.0 and s[-1] == pytest.approx(square.length)
+    assert np.all(np.diff(s) >= 0)
+    # at stage 1's own times the progress is stage 1's arc length
+    assert np.allclose(np.interp(solved.t, t, s), solved.s, atol=square.length * 1e-3)
+    with pytest.raises(PrecompError, match="long"):
+        resample(solved, rounded_square(side=0.02))
+
+
+def test_stage1_retries_other_initial_guesses_and_keeps_the_fastest(square: Contour) -> None:
+    """With retry_slower_than below 1 every attempt counts as 'slow': all guess states run, the best is kept."""
+    lti = toy_lti()
+    single = {}
+    for state in ("simulate", "static", "inverse"):
+        cfg = {"guess_state": state, "retry_guess_states": []}
+        single[state] = solve_stage1(lti, square, a_max=1.0, v_max=1.5, tol_m=MU, n_points=120, config=cfg)
+        assert single[state].success
+    messages: list[str] = []
+    res = solve_stage1(
+        lti,
+        square,
+        a_max=1.0,
+        v_max=1.5,
+        tol_m=MU,
+        n_points=120,
+        config={"retry_slower_than": 0.1},
+        progress=messages.append,
+    )
+    assert res.meta["attempts"] == 3
+    assert res.T_s == pytest.approx(min(r.T_s for r in single.values()), rel=1e-9)
+    assert res.iterations == sum(r.iterations for r in single.values())
+    assert sum("retrying" in m for m in messages) == 2
+    assert any("IPOPT iteration" in m for m in messages)
