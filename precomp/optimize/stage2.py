@@ -1,0 +1,995 @@
+"""Stage 2 of the reference optimizer (the paper's §4.2, eq. 9–10): refine r through the per-axis models.
+
+The time grid is fixed (400 Hz along stage 1's time law); the decision variable is the
+input r (both axes), the outputs γ_i = f_axis(r_{i-h..i-1}) come from the per-axis
+sequence models (the ANNs of eq. 4), and the problem is
+
+    min Σ ‖γ_i − Ξ̄_i‖² + ρ Σ σ_i
+    s.t. γ = f(r),
+         |n_i · (γ_i − Ξ̄_i)| ≤ μ_i + σ_i,  σ ≥ 0     (tolerance as an exact L1 penalty)
+         γ in the workspace, |∂γ| ≤ v_max, |∂²γ| ≤ a_max  (per axis, finite differences)
+         r within the machine's limits (position, velocity, acceleration, with rest
+         before the first and after the last sample, as :func:`precomp.trajectory.check_limits`).
+
+How it is solved (Gauss-Newton interior point): γ is lifted to variables, so the cost is
+quadratic with a constant Hessian, and the only nonlinear constraint is γ = f(r). The
+models are LeakyReLU networks, piecewise linear, so that constraint's second derivative
+vanishes and the Hessian of the Lagrangian is constant: IPOPT gets it as such
+(``hessian_constant``). f and its banded Jacobian are evaluated batched in numpy/torch and
+passed to IPOPT through ``casadi.Callback`` objects (writing the network natively in CasADi
+makes every iteration take about a minute). Internally every variable is in µm and relative
+to the current guess (δr = r − r_guess, e = γ − Ξ̄), which keeps IPOPT well scaled.
+
+Long parts are solved in overlapping windows (a receding horizon with a long preview, see
+``optimize.toml``); the samples before a window are fixed and enter the models as history.
+
+Guarantees: the result's predicted penalised cost and L2 error are never above the initial
+guess's (the best iterate is kept, else the initial guess); its r passes
+``check_limits`` with the machine's limits, or ``success`` is False and ``message`` says why.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import sys
+import time
+import tomllib
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from precomp.errors import PrecompError
+from precomp.trajectory import Limits, Trajectory, check_limits
+
+CONFIG_PATH = Path(__file__).with_name("optimize.toml")
+UM = 1e6  # m -> µm: the solver's internal unit
+
+
+@runtime_checkable
+class SequenceModel(Protocol):
+    """A single-axis causal sequence model at a fixed sample rate (e.g. :class:`precomp.ident.ann.AxisModel`).
+
+    ``predict(r)`` maps a reference (M,) in m to predicted positions (M,) in m, output i from
+    r_{i-lag-history+1} .. r_{i-lag} with samples before the start taken as r_0 (rest).
+    ``jacobian(r)`` is d predict / d r as a dense (M, M) lower-triangular band (m/m). A model
+    that also has an integer ``lag`` and accepts ``jacobian(r, dense=False)`` returning the
+    band (M, history) (entry [i, k] = d γ_i / d r_{i-lag-history+1+k}, indices below 0 meaning
+    r_0) is used in that cheaper form. ``lag`` defaults to 1 (the paper's eq. 4).
+    """
+
+    history: int
+
+    def predict(self, r: np.ndarray) -> np.ndarray: ...
+
+    def jacobian(self, r: np.ndarray) -> np.ndarray: ...
+
+
+# --------------------------------------------------------------------------- configuration
+
+
+@dataclass(frozen=True)
+class Stage2Config:
+    """Stage-2 settings; defaults in ``optimize.toml`` ``[stage2]`` (documented there)."""
+
+    penalty_per_um: float
+    full_horizon_max_samples: int
+    window_samples: int
+    overlap_samples: int
+    max_iter: int
+    max_wall_time_s: float
+    tol: float
+    acceptable_tol: float
+    linear_solver: str
+    mumps_pivot_order: int
+    mu_strategy: str
+    mu_oracle: str
+    torch_threads: int
+    limit_margin: float
+    workspace_margin_m: float
+    output_bound_slack_um: float
+    stall_iterations: int
+    stall_rtol: float
+    stall_feasibility_um: float
+    print_level: int
+    ipopt: dict = field(default_factory=dict)  # extra IPOPT options, passed through
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, **overrides: Any) -> Stage2Config:
+        """Read ``[stage2]`` from ``path`` (default: the package's ``optimize.toml``), then apply overrides."""
+        p = Path(path) if path is not None else CONFIG_PATH
+        try:
+            with open(p, "rb") as fh:
+                table = tomllib.load(fh).get("stage2")
+        except FileNotFoundError:
+            raise PrecompError(f"{p}: no such configuration file") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise PrecompError(f"{p}: not valid TOML ({exc})") from None
+        if table is None:
+            raise PrecompError(f"{p}: no [stage2] table")
+        names = {f.name for f in fields(cls)}
+        unknown = sorted((set(table) | set(overrides)) - names)
+        if unknown:
+            raise PrecompError(f"stage 2 configuration: unknown key(s) {', '.join(unknown)}")
+        values = {**table, **overrides}
+        missing = sorted(names - set(values) - {"ipopt"})
+        if missing:
+            raise PrecompError(f"{p}: [stage2] lacks {', '.join(missing)}")
+        cfg = cls(**values)
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        """Refuse settings that cannot work, with one clear line."""
+        if self.window_samples < 2 or not 0 <= self.overlap_samples < self.window_samples:
+            raise PrecompError(
+                f"stage 2: need window_samples >= 2 and 0 <= overlap_samples < window_samples, "
+                f"got {self.window_samples}, {self.overlap_samples}"
+            )
+        if self.penalty_per_um <= 0 or not 0 <= self.limit_margin < 0.5:
+            raise PrecompError("stage 2: penalty_per_um must be > 0 and limit_margin in [0, 0.5)")
+
+    def with_(self, **changes: Any) -> Stage2Config:
+        """A copy with some settings changed (validated)."""
+        cfg = replace(self, **changes)
+        cfg.validate()
+        return cfg
+
+
+# --------------------------------------------------------------------------- result
+
+
+@dataclass(frozen=True)
+class Stage2Result:
+    """Stage 2's answer. Positions in m, costs in m² (Σ‖γ − Ξ̄‖², eq. 10a), slack in m.
+
+    ``objective_*`` = cost + ``penalty_m`` × slack sum (the penalised problem that is solved);
+    ``lower_bound`` is the output-only QP's optimum of that objective (NaN when not computed).
+    ``deviation`` is each predicted output's distance to the target (the contour when given,
+    else the polyline through Ξ̄). ``success`` is True when ``r`` passes the machine's limits
+    strictly; ``improved`` when it beats the initial guess (otherwise r is the initial guess).
+    ``status``: "solved" (IPOPT converged in every window), "stalled" (stopped when the best iterate
+    stopped improving, see ``stall_*`` in optimize.toml) or "not converged: <IPOPT status>" (iteration
+    or time limit; the best iterate is still kept). ``window_status`` has IPOPT's status per window.
+    """
+
+    r: np.ndarray
+    gamma: np.ndarray
+    deviation: np.ndarray
+    cost_initial: float
+    cost_final: float
+    objective_initial: float
+    objective_final: float
+    lower_bound: float
+    slack_sum: float
+    penalty_m: float
+    status: str
+    seconds: float
+    success: bool
+    improved: bool
+    message: str = ""
+    iterations: int = 0
+    windows: int = 1
+    window_status: list[str] = field(default_factory=list)
+
+    def l2_m(self) -> float:
+        """RMS of the predicted deviation, m (the paper's eq. 11b)."""
+        return float(np.sqrt(np.mean(self.deviation**2)))
+
+
+# --------------------------------------------------------------------------- models
+
+
+class _AxisEvaluator:
+    """One axis's model on a window: outputs of samples [s, e) from a fixed prefix + the window's r."""
+
+    def __init__(self, model: Any, length: int, prefix: int) -> None:
+        self.model = model
+        self.history = int(model.history)
+        self.lag = int(getattr(model, "lag", 1))
+        self.length = length
+        self.prefix = prefix
+        self.band = _has_band_jacobian(model)
+        L, h, lag, P = length, self.history, self.lag, prefix
+        # pattern of d e_i / d r_j inside the window (window-local rows/cols), all inputs that can matter
+        i = np.arange(L)[:, None]
+        j = i - lag - h + 1 + np.arange(h)[None, :]  # window-local input index of band entry k
+        self._band_rows = np.broadcast_to(i, j.shape)
+        if P == 0:
+            jj = np.maximum(j, 0)  # padding before the start is r_0
+            keep = np.ones(j.shape, dtype=bool)
+        else:
+            jj = j
+            keep = j >= 0  # below 0: fixed prefix samples
+        keep &= jj < L
+        self._band_keep = keep
+        self._band_cols = jj
+        rows, cols = self._band_rows[keep], jj[keep]
+        key = np.unique(cols.astype(np.int64) * L + rows)
+        self.pattern_rows = (key % L).astype(np.int64)
+        self.pattern_cols = (key // L).astype(np.int64)
+        self._pattern_key = key
+        self._band_target = np.searchsorted(key, cols.astype(np.int64) * L + rows)
+
+    def outputs(self, seq: np.ndarray) -> np.ndarray:
+        """Predicted outputs (L,) in m for the full sequence prefix + window (P + L,) in m."""
+        return np.asarray(self.model.predict(seq), dtype=float)[self.prefix :]
+
+    def jacobian_values(self, seq: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+        """(outputs (L,) m or None, d outputs / d window inputs at the pattern's entries, column-major, m/m).
+
+        A model with ``jacobian_windows``/``windows`` (as AxisModel) gives the outputs of the same pass.
+        """
+        P = self.prefix
+        out = None
+        if self.band and hasattr(self.model, "jacobian_windows") and hasattr(self.model, "windows"):
+            y, band = self.model.jacobian_windows(self.model.windows(seq))
+            out, band = np.asarray(y, dtype=float)[P:], np.asarray(band, dtype=float)[P:]
+        elif self.band:
+            band = np.asarray(self.model.jacobian(seq, dense=False), dtype=float)[P:]
+        else:
+            dense = np.asarray(self.model.jacobian(seq), dtype=float)
+            return None, dense[P + self.pattern_rows, P + self.pattern_cols]
+        vals = np.bincount(self._band_target, weights=band[self._band_keep], minlength=len(self._pattern_key))
+        return out, vals
+
+
+def _has_band_jacobian(model: Any) -> bool:
+    if not hasattr(model, "lag"):
+        return False
+    try:
+        return "dense" in inspect.signature(model.jacobian).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+class _WindowModel:
+    """Both axes on one window: e(δr) = (f(r_base + δr) − Ξ̄) in µm and its sparse Jacobian, cached."""
+
+    def __init__(self, models: Sequence[Any], prefix_r: np.ndarray, base_r: np.ndarray, target: np.ndarray) -> None:
+        self.L = base_r.shape[0]
+        self.prefix_r = prefix_r  # (P, 2) m, fixed
+        self.base_r = base_r  # (L, 2) m
+        self.target = target  # (L, 2) m
+        self.axes = [_AxisEvaluator(m, self.L, prefix_r.shape[0]) for m in models]
+        L = self.L
+        rows = np.concatenate([ev.pattern_rows + a * L for a, ev in enumerate(self.axes)])
+        cols = np.concatenate([ev.pattern_cols + a * L for a, ev in enumerate(self.axes)])
+        order = np.lexsort((rows, cols))  # casadi stores column-major
+        self.jac_rows, self.jac_cols, self._order = rows[order], cols[order], order
+        self._cache_f: tuple[bytes, np.ndarray] | None = None
+        self._cache_j: tuple[bytes, np.ndarray] | None = None
+        self.n_f = 0
+        self.n_j = 0
+
+    def seq(self, dr_um: np.ndarray, axis: int) -> np.ndarray:
+        L = self.L
+        return np.concatenate([self.prefix_r[:, axis], self.base_r[:, axis] + dr_um[axis * L : (axis + 1) * L] / UM])
+
+    def e(self, dr_um: np.ndarray) -> np.ndarray:
+        """Model error e = f(r) − Ξ̄ (2L,) in µm, x block then y block."""
+        key = dr_um.tobytes()
+        if self._cache_f is not None and self._cache_f[0] == key:
+            return self._cache_f[1]
+        self.n_f += 1
+        out = np.concatenate(
+            [(ev.outputs(self.seq(dr_um, a)) - self.target[:, a]) * UM for a, ev in enumerate(self.axes)]
+        )
+        self._cache_f = (key, out)
+        return out
+
+    def jac(self, dr_um: np.ndarray) -> np.ndarray:
+        """Nonzeros of d e / d δr (column-major order of the pattern), µm/µm."""
+        key = dr_um.tobytes()
+        if self._cache_j is not None and self._cache_j[0] == key:
+            return self._cache_j[1]
+        self.n_j += 1
+        both = [ev.jacobian_values(self.seq(dr_um, a)) for a, ev in enumerate(self.axes)]
+        out = np.concatenate([v for _, v in both])[self._order]
+        if all(y is not None for y, _ in both):
+            e = np.concatenate([(y - self.target[:, a]) * UM for a, (y, _) in enumerate(both)])
+            self._cache_f = (key, e)
+        self._cache_j = (key, out)
+        return out
+
+
+class _Constraints:
+    """g(x) = [e − F(δr); A x] (µm) for x = [δr, e, σ] and its sparse Jacobian, in numpy.
+
+    The Jacobian's pattern is fixed: −dF/dδr (the models' bands), the identity on e, and the
+    constant linear rows A; only the band's values change between calls.
+    """
+
+    def __init__(self, wm: _WindowModel, A_lin: Any, nx: int) -> None:
+        import scipy.sparse as sps
+
+        self.wm, self.A, self.nx = wm, A_lin.tocsr(), nx
+        n2 = 2 * wm.L
+        self.ng = n2 + A_lin.shape[0]
+        a = A_lin.tocoo()
+        rows = np.concatenate([wm.jac_rows, np.arange(n2), n2 + a.row])
+        cols = np.concatenate([wm.jac_cols, n2 + np.arange(n2), a.col])
+        n_model = len(wm.jac_rows)
+        self._const = np.concatenate([np.zeros(n_model), np.ones(n2), a.data])
+        tag = sps.csc_matrix((np.arange(1, len(rows) + 1, dtype=float), (rows, cols)), shape=(self.ng, nx))
+        tag.sort_indices()
+        self.indptr, self.indices = tag.indptr, tag.indices
+        self._perm = tag.data.astype(np.int64) - 1  # CSC slot -> position in (model, identity, linear)
+        self._n_model = n_model
+
+    def g(self, x: np.ndarray) -> np.ndarray:
+        n2 = 2 * self.wm.L
+        return np.concatenate([x[n2 : 2 * n2] - self.wm.e(x[:n2]), self.A @ x])
+
+    def jac_values(self, x: np.ndarray) -> np.ndarray:
+        vals = self._const.copy()
+        vals[: self._n_model] = -self.wm.jac(x[: 2 * self.wm.L])
+        return vals[self._perm]
+
+
+def _constraint_function(con: _Constraints) -> Any:
+    """A casadi Callback G(x) = g whose Jacobian is another Callback with the fixed sparse pattern."""
+    import casadi as ca
+
+    nx, ng = con.nx, con.ng
+    sp = ca.Sparsity(ng, nx, con.indptr.tolist(), con.indices.tolist())
+
+    class _Jac(ca.Callback):
+        def __init__(self, name: str, opts: dict) -> None:
+            ca.Callback.__init__(self)
+            self.construct(name, opts)
+
+        def get_n_in(self) -> int:
+            return 2
+
+        def get_n_out(self) -> int:
+            return 1
+
+        def get_sparsity_in(self, i: int) -> Any:
+            return ca.Sparsity.dense(nx, 1) if i == 0 else ca.Sparsity.dense(ng, 1)
+
+        def get_sparsity_out(self, i: int) -> Any:
+            return sp
+
+        def eval(self, arg: list) -> list:
+            return [ca.DM(sp, con.jac_values(np.asarray(arg[0], dtype=float).ravel()))]
+
+    class _G(ca.Callback):
+        def __init__(self, name: str, opts: dict) -> None:
+            ca.Callback.__init__(self)
+            self._jac: Any = None
+            self.construct(name, opts)
+
+        def get_n_in(self) -> int:
+            return 1
+
+        def get_n_out(self) -> int:
+            return 1
+
+        def get_sparsity_in(self, i: int) -> Any:
+            return ca.Sparsity.dense(nx, 1)
+
+        def get_sparsity_out(self, i: int) -> Any:
+            return ca.Sparsity.dense(ng, 1)
+
+        def eval(self, arg: list) -> list:
+            return [ca.DM(con.g(np.asarray(arg[0], dtype=float).ravel()))]
+
+        def has_jacobian(self) -> bool:
+            return True
+
+        def has_jac_sparsity(self, oind: int, iind: int) -> bool:
+            return True
+
+        def get_jac_sparsity(self, oind: int, iind: int, symmetric: bool) -> Any:
+            return sp  # without it casadi assumes a dense Jacobian
+
+        def get_jacobian(self, name: str, inames: list, onames: list, opts: dict) -> Any:
+            self._jac = _Jac(name, opts)  # keep a reference: casadi does not own Python callbacks
+            return self._jac
+
+    return _G("stage2_constraints", {"enable_fd": False})
+
+
+def _jac_g_function(con: _Constraints) -> Any:
+    """IPOPT's ``jac_g`` as one Callback (x, p) -> (g, dg/dx): skips CasADi's own Jacobian graph."""
+    import casadi as ca
+
+    nx, ng = con.nx, con.ng
+    sp = ca.Sparsity(ng, nx, con.indptr.tolist(), con.indices.tolist())
+
+    class _JacG(ca.Callback):
+        def __init__(self) -> None:
+            ca.Callback.__init__(self)
+            self.construct("stage2_jac_g", {})
+
+        def get_n_in(self) -> int:
+            return 2
+
+        def get_n_out(self) -> int:
+            return 2
+
+        def get_name_in(self, i: int) -> str:
+            return ("x", "p")[i]
+
+        def get_name_out(self, i: int) -> str:
+            return ("g", "jac_g_x")[i]
+
+        def get_sparsity_in(self, i: int) -> Any:
+            return ca.Sparsity.dense(nx, 1) if i == 0 else ca.Sparsity(0, 1)
+
+        def get_sparsity_out(self, i: int) -> Any:
+            return ca.Sparsity.dense(ng, 1) if i == 0 else sp
+
+        def eval(self, arg: list) -> list:
+            x = np.asarray(arg[0], dtype=float).ravel()
+            vals = con.jac_values(x)  # first: it may fill the model's output cache for g
+            return [ca.DM(con.g(x)), ca.DM(sp, vals)]
+
+    return _JacG()
+
+
+# --------------------------------------------------------------------------- linear constraints
+
+
+def _difference_rows(var: np.ndarray, base: np.ndarray, order: int, nx: int) -> tuple[Any, np.ndarray]:
+    """Finite differences of a sequence whose entries are base_k + x[var_k] (var_k < 0: fixed base_k).
+
+    Returns (A (rows × nx) sparse, c (rows,)) with difference = A x + c; rows that involve no
+    variable are dropped (fixed history, already decided).
+    """
+    import scipy.sparse as sps
+
+    coef = np.array([-1.0, 1.0]) if order == 1 else np.array([1.0, -2.0, 1.0])
+    k = len(var) - order
+    if k <= 0:
+        return sps.csr_matrix((0, nx)), np.zeros(0)
+    rows = np.repeat(np.arange(k), order + 1)
+    idx = (np.arange(k)[:, None] + np.arange(order + 1)[None, :]).ravel()
+    vals = np.tile(coef, k)
+    c = (base[idx] * vals).reshape(k, order + 1).sum(axis=1)
+    isvar = var[idx] >= 0
+    A = sps.csr_matrix((vals[isvar], (rows[isvar], var[idx][isvar])), shape=(k, nx))
+    A.sum_duplicates()
+    A.eliminate_zeros()
+    used = np.diff(A.indptr) > 0
+    return A[used], c[used]
+
+
+@dataclass
+class _Linear:
+    """Linear constraints lb ≤ A x + c ≤ ub, assembled block by block."""
+
+    nx: int
+    blocks: list[tuple[Any, np.ndarray, np.ndarray, np.ndarray, bool]] = field(default_factory=list)
+
+    def add(self, A: Any, c: np.ndarray, lb: Any, ub: Any, on_input: bool = False) -> None:
+        """Add rows; ``on_input`` marks constraints on r (the machine's limits, which must hold strictly)."""
+        n = A.shape[0]
+        if n:
+            lo = np.broadcast_to(lb, (n,)).astype(float)
+            hi = np.broadcast_to(ub, (n,)).astype(float)
+            self.blocks.append((A, c, lo, hi, on_input))
+
+    def assemble(self) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray]:
+        """(A, lb − c, ub − c, on_input mask)."""
+        import scipy.sparse as sps
+
+        if not self.blocks:
+            return sps.csc_matrix((0, self.nx)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool)
+        A = sps.vstack([b[0] for b in self.blocks]).tocsc()
+        A.sort_indices()
+        c = np.concatenate([b[1] for b in self.blocks])
+        lb = np.concatenate([b[2] for b in self.blocks]) - c
+        ub = np.concatenate([b[3] for b in self.blocks]) - c
+        mask = np.concatenate([np.full(b[0].shape[0], b[4]) for b in self.blocks])
+        return A, lb, ub, mask
+
+
+def _per_axis(value: Any, what: str) -> np.ndarray:
+    v = np.broadcast_to(np.asarray(value, dtype=float), (2,)).copy()
+    if not np.all(v > 0) or not np.all(np.isfinite(v)):
+        raise PrecompError(f"stage 2: {what} must be positive and finite, got {value}")
+    return v
+
+
+# --------------------------------------------------------------------------- one window
+
+
+@dataclass
+class _Problem:
+    """Everything stage 2 needs, in SI, for the whole horizon."""
+
+    models: tuple[Any, Any]
+    target: np.ndarray  # (M, 2) m
+    normal: np.ndarray  # (M, 2)
+    alpha: np.ndarray  # (M,) rad
+    tol: np.ndarray  # (M,) m
+    v_out: np.ndarray  # (2,) m/s, output velocity bound (with margin)
+    a_out: np.ndarray  # (2,) m/s², output acceleration bound (with margin)
+    limits: Limits
+    rate_hz: float
+    cfg: Stage2Config
+
+    @property
+    def M(self) -> int:
+        return self.target.shape[0]
+
+    @property
+    def history(self) -> int:
+        return max(int(m.history) + int(getattr(m, "lag", 1)) for m in self.models)
+
+
+def _solve_window(
+    pb: _Problem, r: np.ndarray, gamma_fixed: np.ndarray, s: int, e: int, on_iter: Callable[[], None] | None
+) -> tuple[np.ndarray, str, int]:
+    """Optimise r[s:e] with r[:s] fixed; returns (r_window (L, 2) m, IPOPT status, iterations).
+
+    ``gamma_fixed`` holds the predicted outputs of samples before s (they no longer change).
+    The returned r_window is the best candidate found (never worse than r[s:e] on the window's
+    penalised objective, and within r's limits as far as the window's constraints can tell).
+    """
+    import casadi as ca
+
+    cfg, M, L = pb.cfg, pb.M, e - s
+    p0 = max(0, s - pb.history)
+    wm = _WindowModel(pb.models, r[p0:s], r[s:e].copy(), pb.target[s:e])
+    nx = 5 * L  # δr_x, δr_y, e_x, e_y, σ
+    i_dr, i_e, i_sig = 0, 2 * L, 4 * L
+    lin = _Linear(nx)
+    tgt_um = pb.target * UM
+    margin = 1.0 - cfg.limit_margin
+
+    # tolerance: |n·e| − σ ≤ μ
+    import scipy.sparse as sps
+
+    nrm = pb.normal[s:e]
+    ar = np.arange(L)
+    A_tol = sps.csr_matrix(
+        (
+            np.concatenate([nrm[:, 0], nrm[:, 1], -np.ones(L)]),
+            (np.tile(ar, 3), np.concatenate([i_e + ar, i_e + L + ar, i_sig + ar])),
+        ),
+        shape=(L, nx),
+    )
+    A_tol2 = sps.csr_matrix(
+        (
+            np.concatenate([-nrm[:, 0], -nrm[:, 1], -np.ones(L)]),
+            (np.tile(ar, 3), np.concatenate([i_e + ar, i_e + L + ar, i_sig + ar])),
+        ),
+        shape=(L, nx),
+    )
+    mu_um = pb.tol[s:e] * UM
+    lin.add(A_tol, np.zeros(L), -np.inf, mu_um)
+    lin.add(A_tol2, np.zeros(L), -np.inf, mu_um)
+
+    lo_m, hi_m = pb.limits.position_m[:, 0], pb.limits.position_m[:, 1]
+    dt = 1.0 / pb.rate_hz
+    for a in range(2):
+        # output γ = Ξ̄ + e: velocity and acceleration bounds; the two samples before s are fixed
+        nfix = min(s, 2)
+        var = np.concatenate([-np.ones(nfix, dtype=int), i_e + a * L + ar])
+        base = np.concatenate([gamma_fixed[s - nfix : s, a] * UM, tgt_um[s:e, a]])
+        for order, bound in ((1, pb.v_out[a] * dt), (2, pb.a_out[a] * dt * dt)):
+            A, c = _difference_rows(var, base, order, nx)
+            lin.add(A, c, -bound * UM, bound * UM)
+        # input r = r_base + δr: machine velocity/acceleration, rest padding at the very start/end
+        if s == 0:
+            var = np.concatenate([[i_dr + a * L], i_dr + a * L + ar])
+            base = np.concatenate([[wm.base_r[0, a] * UM], wm.base_r[:, a] * UM])
+        else:
+            var = np.concatenate([-np.ones(2, dtype=int), i_dr + a * L + ar])
+            base = np.concatenate([r[s - 2 : s, a] * UM, wm.base_r[:, a] * UM])
+        if e == M:
+            var = np.concatenate([var, [i_dr + a * L + L - 1]])
+            base = np.concatenate([base, [wm.base_r[-1, a] * UM]])
+        vlim = pb.limits.velocity_m_s[a] * margin * dt * UM
+        alim = pb.limits.acceleration_m_s2[a] * margin * dt * dt * UM
+        for order, bound in ((1, vlim), (2, alim)):
+            A, c = _difference_rows(var, base, order, nx)
+            lin.add(A, c, -bound, bound, on_input=True)
+    A_lin, lb_lin, ub_lin, on_input = lin.assemble()
+    half_margin = 0.5 * cfg.limit_margin / (1.0 - cfg.limit_margin)
+    r_allow = half_margin * 0.5 * (ub_lin - lb_lin)[on_input]  # the r rows are symmetric: |Δr| ≤ bound
+    ws_allow = 0.5 * cfg.workspace_margin_m * UM
+
+    # variable bounds: r and γ in the workspace, σ ≥ 0
+    wsm = cfg.workspace_margin_m
+    lbx = np.full(nx, -np.inf)
+    ubx = np.full(nx, np.inf)
+    for a in range(2):
+        sl = slice(i_dr + a * L, i_dr + (a + 1) * L)
+        lbx[sl] = (lo_m[a] + wsm - wm.base_r[:, a]) * UM
+        ubx[sl] = (hi_m[a] - wsm - wm.base_r[:, a]) * UM
+        sl = slice(i_e + a * L, i_e + (a + 1) * L)
+        lbx[sl] = (lo_m[a] - pb.target[s:e, a]) * UM
+        ubx[sl] = (hi_m[a] - pb.target[s:e, a]) * UM
+    lbx[i_sig:] = 0.0
+    # a base r slightly outside the (margin-shrunk) workspace would make the start infeasible
+    x0 = np.zeros(nx)
+    x0[:i_e] = np.clip(0.0, lbx[:i_e], ubx[:i_e])
+    e0 = wm.e(x0[:i_e])
+    x0[i_e:i_sig] = e0
+    x0[i_sig:] = np.maximum(0.0, np.abs(nrm[:, 0] * e0[:L] + nrm[:, 1] * e0[L:]) - mu_um)
+
+    w = 1.0 / L  # objective scale: per sample
+    rho = cfg.penalty_per_um
+
+    def objective(x: np.ndarray) -> float:
+        ee = x[i_e:i_sig]
+        return w * (float(ee @ ee) + rho * float(x[i_sig:].sum()))
+
+    x = ca.MX.sym("x", nx)
+    con = _Constraints(wm, A_lin, nx)
+    G = _constraint_function(con)
+    g = G(x)
+    jac_g = _jac_g_function(con)
+    f = w * (ca.sumsqr(x[i_e:i_sig]) + rho * ca.sum1(x[i_sig:]))
+    lam_f = ca.MX.sym("lam_f")
+    lam_g = ca.MX.sym("lam_g", g.shape[0])
+    p = ca.MX.sym("p", 0)
+    hdiag = np.zeros(nx)
+    hdiag[i_e:i_sig] = 2.0 * w
+    h_sp = ca.Sparsity.diag(nx)
+    hess = ca.Function(
+        "stage2_hess",
+        [x, p, lam_f, lam_g],
+        [lam_f * ca.DM(h_sp, hdiag)],
+        ["x", "p", "lam_f", "lam_g"],
+        ["triu_hess_gamma_x_x"],
+    )
+
+    def evaluate(xc: np.ndarray) -> tuple[float, bool, float]:
+        """(penalised objective with γ = f(r), r within its bounds, worst output-bound excess in µm)."""
+        dr = xc[:i_e]
+        z = np.zeros(nx)
+        z[:i_e] = dr
+        ee = wm.e(dr)
+        z[i_e:i_sig] = ee
+        z[i_sig:] = np.maximum(0.0, np.abs(nrm[:, 0] * ee[:L] + nrm[:, 1] * ee[L:]) - mu_um)
+        v = A_lin @ z
+        excess = np.maximum(v - ub_lin, lb_lin - v)
+        # r's bounds were tightened by the margins; an iterate may use half of them (check_limits decides at the end)
+        r_ok = bool(
+            np.all(dr >= lbx[:i_e] - ws_allow)
+            and np.all(dr <= ubx[:i_e] + ws_allow)
+            and np.all(excess[on_input] <= r_allow)
+        )
+        out_excess = float(excess[~on_input].max(initial=0.0))
+        return objective(z), r_ok, out_excess
+
+    _, _, excess0 = evaluate(x0)
+    allowed = max(excess0, cfg.output_bound_slack_um)
+    value0 = evaluate(x0)[0]
+    track = _Best(x0, value0, value0)
+
+    def judge(xc: np.ndarray, gc: np.ndarray) -> bool:
+        """Keep the best admissible iterate; stop IPOPT when it has stalled (True)."""
+        if on_iter is not None:
+            on_iter()
+        val, r_ok, out_excess = evaluate(xc)
+        track.iterations += 1
+        if r_ok and out_excess <= allowed and val < track.value:
+            track.x, track.value = xc.copy(), val
+        # stalling counts only on (nearly) primal-feasible iterates: early ones wander by design
+        infeasibility = float(np.max(np.maximum(gc - ubg, lbg - gc), initial=0.0))
+        if infeasibility <= cfg.stall_feasibility_um:
+            track.history.append(track.value)
+        return track.stalled(cfg.stall_iterations, cfg.stall_rtol)
+
+    lbg = np.concatenate([np.zeros(2 * L), lb_lin])
+    ubg = np.concatenate([np.zeros(2 * L), ub_lin])
+    recorder = _Recorder(nx, g.shape[0], judge)
+    opts = {
+        "hess_lag": hess,
+        "jac_g": jac_g,
+        "iteration_callback": recorder,
+        "print_time": False,
+        "ipopt": {
+            "hessian_constant": "yes",
+            "linear_solver": cfg.linear_solver,
+            "mu_strategy": cfg.mu_strategy,
+            "mu_oracle": cfg.mu_oracle,
+            **({"mumps_pivot_order": cfg.mumps_pivot_order} if cfg.linear_solver == "mumps" else {}),
+            "max_iter": cfg.max_iter,
+            "max_wall_time": cfg.max_wall_time_s,
+            "tol": cfg.tol,
+            "acceptable_tol": cfg.acceptable_tol,
+            "print_level": cfg.print_level,
+            "sb": "yes",
+            **({"print_timing_statistics": "yes"} if cfg.print_level >= 5 else {}),
+            **cfg.ipopt,
+        },
+    }
+    solver = ca.nlpsol("stage2", "ipopt", {"x": x, "f": f, "g": g}, opts)
+    sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+    status = str(solver.stats().get("return_status", "unknown"))
+    iters = int(solver.stats().get("iter_count", 0))
+
+    final = np.asarray(sol["x"], dtype=float).ravel()
+    val, r_ok, out_excess = evaluate(final)
+    best_x = final if (r_ok and out_excess <= allowed and val <= track.value) else track.x
+    r_win = wm.base_r + best_x[:i_e].reshape(2, L).T / UM
+    return r_win, status, iters
+
+
+@dataclass
+class _Best:
+    """The best admissible iterate of one window's solve, and the best value after each iteration."""
+
+    x: np.ndarray
+    value: float
+    initial: float = math.inf
+    iterations: int = 0
+    history: list[float] = field(default_factory=list)
+
+    def stalled(self, window: int, rtol: float) -> bool:
+        """True when the last ``window`` feasible iterations improved the best value by less than ``rtol``.
+
+        Only after an improvement on the initial guess.
+        """
+        if window <= 0 or len(self.history) <= window or self.value >= self.initial:
+            return False
+        old, new = self.history[-1 - window], self.history[-1]
+        return old - new <= rtol * abs(new)
+
+
+class _Recorder:
+    """An IPOPT iteration callback (casadi.Callback) that hands each iterate's x to ``judge``; True stops IPOPT."""
+
+    def __new__(cls, nx: int, ng: int, judge: Callable[[np.ndarray, np.ndarray], bool]) -> Any:
+        import casadi as ca
+
+        class _Rec(ca.Callback):
+            def __init__(self) -> None:
+                ca.Callback.__init__(self)
+                self.construct("stage2_iterations", {})
+
+            def get_n_in(self) -> int:
+                return ca.nlpsol_n_out()
+
+            def get_n_out(self) -> int:
+                return 1
+
+            def get_name_in(self, i: int) -> str:
+                return ca.nlpsol_out(i)
+
+            def get_name_out(self, i: int) -> str:
+                return "ret"
+
+            def get_sparsity_in(self, i: int) -> Any:
+                name = ca.nlpsol_out(i)
+                if name == "f":
+                    return ca.Sparsity.scalar()
+                if name in ("x", "lam_x"):
+                    return ca.Sparsity.dense(nx)
+                if name in ("g", "lam_g"):
+                    return ca.Sparsity.dense(ng)
+                return ca.Sparsity(0, 0)
+
+            def eval(self, arg: list) -> list:
+                x = np.asarray(arg[0], dtype=float).ravel()
+                g = np.asarray(arg[ca.nlpsol_out().index("g")], dtype=float).ravel()
+                return [1 if judge(x, g) else 0]
+
+        return _Rec()
+
+
+# --------------------------------------------------------------------------- driver
+
+
+def windows(m: int, cfg: Stage2Config) -> list[tuple[int, int, int]]:
+    """The horizon's windows as (start, end, commit): solve [start, end), keep [start, commit)."""
+    if m <= cfg.full_horizon_max_samples:
+        return [(0, m, m)]
+    step = cfg.window_samples - cfg.overlap_samples
+    out = []
+    s = 0
+    while True:
+        e = min(s + cfg.window_samples, m)
+        commit = e if e == m else s + step
+        out.append((s, e, commit))
+        if e == m:
+            return out
+        s = commit
+
+
+def predict(models: Sequence[Any], r: np.ndarray) -> np.ndarray:
+    """Predicted outputs (M, 2) in m of both axes' models for an input r (M, 2) in m."""
+    return np.column_stack([np.asarray(models[a].predict(r[:, a]), dtype=float) for a in range(2)])
+
+
+def normals(alpha: np.ndarray) -> np.ndarray:
+    """Unit normals (M, 2) of the local frames with tangent angle alpha (M,) in rad (eq. 6)."""
+    return np.column_stack([-np.sin(alpha), np.cos(alpha)])
+
+
+def penalised(gamma: np.ndarray, target: np.ndarray, normal: np.ndarray, tol: np.ndarray) -> tuple[float, float]:
+    """(cost Σ‖γ − Ξ̄‖² in m², slack Σ max(0, |n·(γ − Ξ̄)| − μ) in m)."""
+    err = gamma - target
+    dn = np.abs(np.sum(normal * err, axis=1))
+    return float(np.sum(err * err)), float(np.sum(np.maximum(0.0, dn - tol)))
+
+
+def target_deviation(gamma: np.ndarray, target: np.ndarray, contours: Any = None) -> np.ndarray:
+    """Distance (M,) in m from each output to the contour(s) if given, else to the polyline through the target."""
+    from precomp.metrics import deviation
+
+    if contours is not None:
+        return np.asarray(deviation(gamma, contours), dtype=float)
+    keep = np.ones(len(target), dtype=bool)
+    keep[1:] = np.any(np.diff(target, axis=0) != 0, axis=1)
+    pts = target[keep]
+    if len(pts) < 2:
+        return np.linalg.norm(gamma - pts[0], axis=1)
+    return np.asarray(deviation(gamma, (pts[:-1], pts[1:])), dtype=float)
+
+
+def _rms(d: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(d * d)))
+
+
+def _check_inputs(target: Any, r0: Any, alpha: Any, tol_m: Any) -> tuple[np.ndarray, ...]:
+    tgt = np.asarray(target, dtype=float)
+    r = np.asarray(r0, dtype=float)
+    if tgt.ndim != 2 or tgt.shape[1] != 2 or tgt.shape[0] < 3:
+        raise PrecompError(f"stage 2: target must be M x 2 (m) with M >= 3, got shape {tgt.shape}")
+    if r.shape != tgt.shape:
+        raise PrecompError(f"stage 2: initial guess shape {r.shape} differs from the target's {tgt.shape}")
+    al = np.broadcast_to(np.asarray(alpha, dtype=float), (tgt.shape[0],)).copy()
+    tol = np.broadcast_to(np.asarray(tol_m, dtype=float), (tgt.shape[0],)).copy()
+    for name, v in (("target", tgt), ("initial guess", r), ("alpha", al), ("tolerance", tol)):
+        if not np.all(np.isfinite(v)):
+            raise PrecompError(f"stage 2: {name} has NaN or infinite values")
+    if np.any(tol <= 0):
+        raise PrecompError("stage 2: the tolerance must be positive")
+    return tgt, r, al, tol
+
+
+def solve_stage2(
+    models: Sequence[SequenceModel],
+    target: np.ndarray,
+    r0: np.ndarray,
+    alpha: np.ndarray,
+    tol_m: float | np.ndarray,
+    a_max: float | np.ndarray,
+    v_max: float | np.ndarray,
+    limits: Limits,
+    rate_hz: float = 400.0,
+    config: Stage2Config | None = None,
+    progress: Callable[[int, int, int], None] | None = None,
+    contours: Any = None,
+    lower_bound: bool = True,
+) -> Stage2Result:
+    """Refine the input r (M, 2) so that the models' outputs track the target Ξ̄ (M, 2), eq. (10).
+
+    ``models``: (model_x, model_y), :class:`SequenceModel` at ``rate_hz``. ``target``: the contour
+    sampled at ``rate_hz`` along stage 1's time law (m). ``r0``: the initial guess (m). ``alpha``:
+    tangent angle (rad) of the contour at each target sample (the local frame of eq. 6). ``tol_m``:
+    tolerance μ (m, scalar or (M,)). ``a_max``/``v_max``: bounds on the predicted output's
+    acceleration (m/s²) and velocity (m/s) per axis; ``limits``: the machine's limits, which r
+    itself must respect (checked with :func:`check_limits` at the end). ``progress(iterations,
+    windows_done, windows_total)`` is called after every IPOPT iteration. ``contours``: the target
+    geometry for the reported deviation (else the polyline through the target). ``lower_bound``:
+    also solve the output-only QP (:mod:`precomp.optimize.qp`) for ``Stage2Result.lower_bound``.
+    """
+    t_start = time.perf_counter()
+    cfg = config if config is not None else Stage2Config.load()
+    tgt, r_init, al, tol = _check_inputs(target, r0, alpha, tol_m)
+    if len(models) != 2:
+        raise PrecompError(f"stage 2: expected two axis models (x, y), got {len(models)}")
+    margin = 1.0 - cfg.limit_margin
+    v_out = _per_axis(v_max, "v_max") * margin
+    a_out = _per_axis(a_max, "a_max") * margin
+    pb = _Problem(tuple(models), tgt, normals(al), al, tol, v_out, a_out, limits, float(rate_hz), cfg)  # type: ignore[arg-type]
+
+    with _torch_threads(cfg.torch_threads):
+        return _solve(pb, r_init, cfg, progress, contours, lower_bound, t_start)
+
+
+@contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    """Run torch (if it is loaded) on ``n`` threads meanwhile: the models' small batches lose with more."""
+    torch = sys.modules.get("torch")
+    if torch is None or n <= 0:
+        yield
+        return
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def _solve(
+    pb: _Problem,
+    r_init: np.ndarray,
+    cfg: Stage2Config,
+    progress: Callable[[int, int, int], None] | None,
+    contours: Any,
+    lower_bound: bool,
+    t_start: float,
+) -> Stage2Result:
+    """solve_stage2 after the inputs are checked."""
+    models, tgt, tol, rate_hz, limits = pb.models, pb.target, pb.tol, pb.rate_hz, pb.limits
+    v_out, a_out, al = pb.v_out, pb.a_out, pb.alpha
+    penalty_m = cfg.penalty_per_um / UM
+    gamma0 = predict(models, r_init)
+    cost0, slack0 = penalised(gamma0, tgt, pb.normal, tol)
+    obj0 = cost0 + penalty_m * slack0
+
+    lb = math.nan
+    if lower_bound:
+        from precomp.optimize.qp import solve_output_qp
+
+        qp = solve_output_qp(tgt, al, tol, v_out, a_out, limits.position_m, rate_hz, cfg.penalty_per_um)
+        lb = qp.objective
+
+    wins = windows(pb.M, cfg)
+    r = r_init.copy()
+    statuses: list[str] = []
+    iters_total = 0
+    done = 0
+
+    def on_iter() -> None:
+        nonlocal iters_total
+        iters_total += 1
+        if progress is not None:
+            progress(iters_total, done, len(wins))
+
+    gamma = gamma0.copy()
+    for s, e, _commit in wins:  # r[commit:e] stays as the next window's warm start
+        r_win, status, _ = _solve_window(pb, r, gamma, s, e, on_iter)
+        r[s:e] = r_win
+        statuses.append(status)
+        gamma = predict(models, r)  # outputs before the next window are now fixed
+        done += 1
+        if progress is not None:
+            progress(iters_total, done, len(wins))
+
+    cost1, slack1 = penalised(gamma, tgt, pb.normal, tol)
+    obj1 = cost1 + penalty_m * slack1
+    dev0 = target_deviation(gamma0, tgt, contours)
+    dev1 = target_deviation(gamma, tgt, contours)
+    viol = check_limits(Trajectory(r, rate_hz=rate_hz), limits)
+    # the promise: never worse than the start in the solved objective, in Σ‖γ − Ξ̄‖², nor in the L2 deviation
+    improved = obj1 < obj0 and cost1 <= cost0 and _rms(dev1) <= _rms(dev0) and not viol
+    message = ""
+    if not improved:
+        reason = "breaks the machine's limits" if viol else "is not better than the initial guess"
+        r, gamma, cost1, slack1, obj1, dev1 = r_init.copy(), gamma0, cost0, slack0, obj0, dev0
+        viol = check_limits(Trajectory(r, rate_hz=rate_hz), limits)
+        message = f"the optimised reference {reason}; kept the initial guess"
+    if viol:
+        message = (message + "; " if message else "") + "; ".join(v.describe() for v in viol)
+    names = {"Solve_Succeeded": "solved", "Solved_To_Acceptable_Level": "solved", "User_Requested_Stop": "stalled"}
+    kinds = {names.get(st, st) for st in statuses}
+    if kinds <= {"solved", "stalled"}:
+        status = "stalled" if "stalled" in kinds else "solved"  # stalled: no progress left, best iterate kept
+    else:
+        status = "not converged: " + ", ".join(sorted(kinds - {"solved", "stalled"}))
+    return Stage2Result(
+        r=r,
+        gamma=gamma,
+        deviation=dev1,
+        cost_initial=cost0,
+        cost_final=cost1,
+        objective_initial=obj0,
+        objective_final=obj1,
+        lower_bound=lb,
+        slack_sum=slack1,
+        penalty_m=penalty_m,
+        status=status,
+        seconds=time.perf_counter() - t_start,
+        success=not viol,
+        improved=improved,
+        message=message,
+        iterations=iters_total,
+        windows=len(wins),
+        window_status=statuses,
+    )

@@ -1,0 +1,231 @@
+"""Stage 2 (eq. 9–10): refinement of r through per-axis sequence models, and the output-only QP."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np
+import pytest
+
+from precomp.errors import PrecompError
+from precomp.optimize import toy
+from precomp.optimize.qp import solve_output_qp
+from precomp.optimize.stage2 import (
+    SequenceModel,
+    Stage2Config,
+    _constraint_function,
+    _Constraints,
+    _WindowModel,
+    penalised,
+    predict,
+    solve_stage2,
+    target_deviation,
+)
+from precomp.trajectory import Limits, Trajectory, check_limits
+
+TOL = 20e-6
+LIMITS = Limits.from_values([-0.19, 0.19], 1.5, 40.0)
+FREQ_HZ = 10.0  # toy closed-loop bandwidth: its memory (~0.1 s) fits a short history
+
+
+def small_config(**changes):
+    return Stage2Config.load(**changes)
+
+
+@pytest.fixture(scope="module")
+def ann():
+    """A small LeakyReLU MLP (precomp.ident.ann.AxisModel) trained on the toy nonlinear axis."""
+    pytest.importorskip("torch")
+    from precomp.ident.ann import AxisModel
+
+    series = []
+    for k in range(6):
+        r = toy.excitation(3000, seed=k, amplitude_m=0.005, corner_hz=3.0)
+        series.append((r, toy.toy_axis(r, freq_hz=FREQ_HZ)))
+    model = AxisModel(
+        hidden=(32, 16),
+        history=40,
+        epochs=8,
+        batch_size=1024,
+        patience=4,
+        seed=0,
+        device="cpu",
+        threads=1,
+        progress=False,
+    )
+    return model.fit_series(series)
+
+
+@pytest.fixture(scope="module")
+def fir():
+    return toy.FIRModel.of_toy_axis(history=40, freq_hz=FREQ_HZ)
+
+
+@pytest.fixture(scope="module")
+def corner():
+    return toy.corner_target(side_m=0.005, speed_m_s=0.02, radius_m=3e-4, dwell_s=0.1)
+
+
+def test_models_satisfy_the_protocol(ann, fir):
+    assert isinstance(ann, SequenceModel)
+    assert isinstance(fir, SequenceModel)
+
+
+@pytest.mark.parametrize("which", ["ann", "fir"])
+@pytest.mark.parametrize("prefix", [0, 30])
+def test_constraint_jacobian_matches_finite_differences(which, prefix, ann, fir, corner):
+    """The Jacobian IPOPT gets (through the casadi Callback) equals central differences of g."""
+    import casadi as ca
+    import scipy.sparse as sps
+
+    model = ann if which == "ann" else fir
+    target, _ = corner
+    rng = np.random.default_rng(1)
+    r = target + 1e-4 * rng.standard_normal(target.shape)
+    L = 60
+    wm = _WindowModel((model, model), r[:prefix], r[prefix : prefix + L].copy(), target[prefix : prefix + L])
+    nx = 5 * L
+    A = sps.random(7, nx, density=0.05, random_state=0, format="csr")
+    con = _Constraints(wm, A, nx)
+    G = _constraint_function(con)
+    xs = ca.MX.sym("x", nx)
+    jac_fun = ca.Function("j", [xs], [ca.jacobian(G(xs), xs)])
+    x0 = rng.standard_normal(nx)  # µm
+    J = np.asarray(ca.DM(jac_fun(x0)).full())
+    h = 1e-3  # µm: small against the distance to the networks' kinks
+    fd = np.empty_like(J)
+    for k in range(nx):
+        dx = np.zeros(nx)
+        dx[k] = h
+        fd[:, k] = (con.g(x0 + dx) - con.g(x0 - dx)) / (2 * h)
+    assert np.abs(J).max() > 0.1
+    np.testing.assert_allclose(J, fd, atol=2e-4 * np.abs(fd).max())
+
+
+def _run(models, target, alpha, r0=None, **cfg):
+    return solve_stage2(
+        models,
+        target,
+        target.copy() if r0 is None else r0,
+        alpha,
+        TOL,
+        a_max=2.0,
+        v_max=0.5,
+        limits=LIMITS,
+        config=small_config(**cfg),
+    )
+
+
+def test_reduces_predicted_error_on_a_corner(ann, corner):
+    target, alpha = corner
+    res = _run((ann, ann), target, alpha)
+    gamma0 = predict((ann, ann), target)
+    l2_0 = np.sqrt(np.mean(target_deviation(gamma0, target) ** 2))
+    assert res.success and res.improved, res.message
+    assert res.l2_m() < 0.2 * l2_0  # tracking the raw target at 20 mm/s lags by ~hundreds of µm
+    assert res.cost_final < 0.05 * res.cost_initial
+    # the reported numbers are those of the returned r
+    np.testing.assert_allclose(res.gamma, predict((ann, ann), res.r))
+    cost, slack = penalised(
+        res.gamma, target, np.column_stack([-np.sin(alpha), np.cos(alpha)]), np.full(len(alpha), TOL)
+    )
+    assert cost == pytest.approx(res.cost_final)
+    assert slack == pytest.approx(res.slack_sum, abs=1e-12)
+    assert not check_limits(Trajectory(res.r), LIMITS)
+    # the output-only QP bounds what any reference can do
+    assert res.lower_bound <= res.objective_final * (1 + 1e-6)
+
+
+def test_never_worse_than_the_initial_guess(ann, corner):
+    target, alpha = corner
+    # stopped early: whatever IPOPT reached, the answer is no worse than the start
+    early = _run((ann, ann), target, alpha, max_iter=2)
+    assert early.cost_final <= early.cost_initial
+    assert early.objective_final <= early.objective_initial
+    # started from an (almost) optimal reference: it must not get worse either
+    again = _run((ann, ann), target, alpha, r0=early.r, max_iter=3)
+    assert again.objective_final <= again.objective_initial
+    assert again.cost_initial == pytest.approx(early.cost_final)
+    assert not again.improved or again.objective_final < again.objective_initial
+
+
+def test_limits_of_the_machine_hold_strictly(fir, corner):
+    """With a machine whose acceleration limit binds, r still passes check_limits."""
+    target, alpha = corner
+    tight = Limits.from_values([-0.19, 0.19], 1.5, 4.0)
+    free = solve_stage2(
+        (fir, fir), target, target.copy(), alpha, TOL, 2.0, 0.5, LIMITS, config=small_config(), lower_bound=False
+    )
+    acc = np.abs(np.diff(np.vstack([free.r[:1], free.r, free.r[-1:]]), 2, axis=0)).max() * 400**2
+    assert acc > 4.0  # the unconstrained answer would break the tight limit
+    res = solve_stage2(
+        (fir, fir), target, target.copy(), alpha, TOL, 2.0, 0.5, tight, config=small_config(), lower_bound=False
+    )
+    assert res.success, res.message
+    assert not check_limits(Trajectory(res.r), tight)
+    assert res.cost_final < 0.1 * res.cost_initial
+
+
+def test_initial_guess_outside_the_limits_is_flagged(fir, corner):
+    """If nothing better that is within limits is found, the answer says so instead of pretending."""
+    target, alpha = corner
+    r0 = target.copy()
+    r0[len(r0) // 2 :, 0] += 0.002  # a 2 mm step: far beyond 40 m/s² at 400 Hz
+    res = solve_stage2(
+        (fir, fir), target, r0, alpha, TOL, 2.0, 0.5, LIMITS, config=small_config(max_iter=1), lower_bound=False
+    )
+    if res.success:
+        assert not check_limits(Trajectory(res.r), LIMITS)
+    else:
+        assert "limit" in res.message
+
+
+def test_windows_agree_with_the_full_horizon(fir):
+    # a sharp corner at speed: the output bounds make it unreachable, so the optimum has a real cost
+    target, alpha = toy.corner_target(side_m=0.006, speed_m_s=0.03, radius_m=1e-5, dwell_s=0.1)
+    full = _run((fir, fir), target, alpha)
+    win = _run((fir, fir), target, alpha, full_horizon_max_samples=100, window_samples=120, overlap_samples=60)
+    assert win.windows >= 3 and full.windows == 1
+    assert win.success and full.success
+    assert full.lower_bound > 0
+    assert full.lower_bound <= full.objective_final and win.lower_bound <= win.objective_final
+    assert win.objective_final == pytest.approx(full.objective_final, rel=0.02)
+    assert win.l2_m() == pytest.approx(full.l2_m(), rel=0.05)
+
+
+def test_output_qp_is_a_lower_bound_and_respects_its_bounds():
+    # a sharp corner at speed: the raw target breaks a_max, so the best output must cut it
+    target, alpha = toy.corner_target(side_m=0.004, speed_m_s=0.05, radius_m=1e-5, dwell_s=0.05)
+    pos = np.array([[-0.19, 0.19], [-0.19, 0.19]])
+    qp = solve_output_qp(target, alpha, TOL, 0.5, 2.0, pos, 400.0, 1000.0)
+    assert qp.objective > 0
+    acc = np.abs(np.diff(qp.gamma, 2, axis=0)).max() * 400**2
+    assert acc <= 2.0 * (1 + 1e-5)
+    raw = np.abs(np.diff(target, 2, axis=0)).max() * 400**2
+    assert raw > 2.0
+    # any output within the bounds costs at least as much, e.g. the target smoothed to within them
+    from scipy.ndimage import uniform_filter1d
+
+    smooth = target.copy()
+    for _ in range(50):
+        smooth = uniform_filter1d(smooth, 9, axis=0, mode="nearest")
+        if np.abs(np.diff(smooth, 2, axis=0)).max() * 400**2 <= 2.0:
+            break
+    assert np.abs(np.diff(smooth, 2, axis=0)).max() * 400**2 <= 2.0
+    nrm = np.column_stack([-np.sin(alpha), np.cos(alpha)])
+    cost, slack = penalised(smooth, target, nrm, np.full(len(alpha), TOL))
+    assert qp.objective <= cost + 1e-3 * slack
+
+
+def test_bad_input_and_configuration_are_refused(fir, corner):
+    target, alpha = corner
+    with pytest.raises(PrecompError, match="unknown"):
+        Stage2Config.load(not_a_setting=1)
+    with pytest.raises(PrecompError, match="overlap"):
+        Stage2Config.load(window_samples=100, overlap_samples=100)
+    with pytest.raises(PrecompError, match="shape"):
+        solve_stage2((fir, fir), target, target[:-1], alpha, TOL, 2.0, 0.5, LIMITS)
+    with pytest.raises(PrecompError, match="tolerance"):
+        solve_stage2((fir, fir), target, target, alpha, 0.0, 2.0, 0.5, LIMITS)
