@@ -127,3 +127,45 @@ def plot_tradeoff(curves: dict[str, dict[str, np.ndarray]], path: str | Path, ti
         save_figure(fig, path)
     finally:
         plt.close(fig)
+
+
+def plot_optimization(result: Any, part: Any, path: str | Path, tol_um: float | None = None) -> None:
+    """The paper's Fig. 8 and Fig. 10 for an optimization result, one row per contour.
+
+    Left (Fig. 8): the part, the optimized input, and, when the result was run, the measured output
+    of the optimized and of the baseline reference, in mm. Right (Fig. 10): deviation from the
+    contour (µm) versus progress (mm) of both measured outputs (when run), with the tolerance.
+    """
+    from precomp.metrics import deviation
+
+    plt = _pyplot()
+    rows = len(result.contours)
+    fig, axes = plt.subplots(rows, 2, figsize=(12, 4.5 * rows), squeeze=False)
+    by_name = {c.name: c for c in part.contours}
+    for row, cr in zip(axes, result.contours, strict=True):
+        contour = by_name[cr.contour]
+        ax, dx = row
+        ring = np.vstack([contour.points, contour.points[:1]]) * 1e3
+        ax.plot(ring[:, 0], ring[:, 1], "k-", lw=1.0, label="part")
+        ax.plot(cr.reference.r[:, 0] * 1e3, cr.reference.r[:, 1] * 1e3, "C2--", lw=0.8, label="optimized input")
+        series = {"optimized output": cr.runs.get("optimized"), "baseline output": cr.runs.get("baseline")}
+        for (label, run), colour in zip(series.items(), ("C0", "C3"), strict=True):
+            if run is not None:
+                ax.plot(run.measured[:, 0] * 1e3, run.measured[:, 1] * 1e3, colour, lw=0.8, label=label)
+                d, s = deviation(run.measured, contour, return_progress=True)
+                order = np.argsort(s)
+                dx.plot(s[order] * 1e3, d[order] * 1e6, colour, lw=0.8, label=f"{label} (measured)")
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
+        ax.set_title(f"{cr.contour}: T = {cr.time_s:.3f} s" + (" [best found]" if cr.best_found else ""))
+        ax.legend(fontsize=8)
+        if tol_um is not None:
+            dx.axhline(tol_um, color="k", ls=":", lw=1.0, label=f"tolerance {tol_um:g} µm")
+        dx.set_xlabel("progress s (mm)")
+        dx.set_ylabel("deviation (µm)")
+        dx.set_yscale("symlog", linthresh=10.0)
+        dx.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)

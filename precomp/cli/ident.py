@@ -209,19 +209,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _default_models_dir() -> Path:
-    """The shipped models: ``models/`` of a source checkout, else the copy bundled in the wheel."""
-    import precomp
-
-    root = Path(precomp.__file__).resolve().parent
-    for candidate in (root.parent / "models", root / "_bundled" / "models"):
-        if (candidate / "metadata.json").is_file():
-            return candidate
-    return root.parent / "models"
-
-
 def cmd_validate_models(args: argparse.Namespace) -> int:
     """``precomp validate-models [--json]``."""
+    from precomp.ident.io import default_models_dir
     from precomp.ident.validate import validate_models
 
     machine = None
@@ -229,7 +219,7 @@ def cmd_validate_models(args: argparse.Namespace) -> int:
         from precomp.machine import load_machine
 
         machine = load_machine(args.preset)
-    folder = args.models or _default_models_dir()
+    folder = args.models or default_models_dir()
     report = validate_models(folder, machine=machine, data=args.data, progress=not args.no_progress)
     if args.json:
         from precomp.cli._common import print_json

@@ -1,9 +1,123 @@
-"""CLI commands of this group (filled in by the issue that owns them)."""
+"""``precomp optimize``: the two-stage reference optimization for a part."""
 
 from __future__ import annotations
 
 import argparse
+import sys
+
+from precomp.cli._common import mm_pair, print_json, resolve_part
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add this group's commands to the ``precomp`` parser."""
+    """Add ``optimize`` to the ``precomp`` parser."""
+    p = sub.add_parser(
+        "optimize",
+        help="optimized reference for a part (stage 1 on the LTI model, stage 2 through the ANNs)",
+        description=(
+            "For each contour of the part: stage 1 fixes a minimum-time law on the LTI model within the tolerance "
+            "(eq. 8), stage 2 refines the 400 Hz reference through the per-axis ANNs (eq. 10). Writes the optimized "
+            "reference (never one that breaks the machine's limits) and prints the predicted L1/L2/L-inf and the "
+            "time; --run also runs it and the same-time baseline on the simulated stage."
+        ),
+    )
+    p.add_argument("part", metavar="PART.svg", help="SVG part file, or the name of a bundled geometry (letter_r.svg)")
+    p.add_argument("--amax", type=float, required=True, metavar="A", help="acceleration limit of the output, m/s²")
+    p.add_argument("--vmax", type=float, metavar="V", help="velocity limit of the output, m/s (default: machine's)")
+    p.add_argument("--tol-um", type=float, default=20.0, metavar="MU", help="contour tolerance μ in µm (default 20)")
+    p.add_argument("--models", metavar="DIR", help="model folder (default: the shipped models/)")
+    p.add_argument("-o", "--output", metavar="OUT.csv|.npz|.mcap", help="where to write the reference (.mcap: the run)")
+    p.add_argument("--run", action="store_true", help="run the result and the same-time baseline on the machine")
+    p.add_argument("--seed", type=int, default=0, help="seed of the machine's runs (default 0)")
+    p.add_argument("--origin", type=mm_pair, metavar="X,Y", help="centre of the part's bounding box, mm (default 0,0)")
+    p.add_argument("--contour", type=int, action="append", metavar="K", help="optimize only contour K (repeatable)")
+    p.add_argument("--json", action="store_true", help="print one JSON object with the results")
+    p.add_argument("--plot", metavar="FILE.png", help="draw the paper's Fig. 8 and Fig. 10 for the result")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.set_defaults(func=cmd_optimize)
+
+
+def cmd_optimize(args: argparse.Namespace) -> int:
+    """Optimize, write, print; exit 1 when only a best-found (flagged) trajectory could be made."""
+    from precomp.geometry import load_part
+    from precomp.machine import load_machine
+    from precomp.optimize.pipeline import optimize_part, write_result
+
+    machine = load_machine()
+    part = load_part(resolve_part(args.part), origin_m=args.origin, limits=machine.limits)
+    if args.output and args.output.lower().endswith(".mcap") and not args.run:
+        from precomp.errors import PrecompError
+
+        raise PrecompError(f"{args.output}: an MCAP output is a run log; add --run, or write .csv or .npz")
+    progress = None if args.quiet else _Progress()
+    result = optimize_part(
+        part,
+        a_max=args.amax,
+        v_max=args.vmax,
+        tol_m=args.tol_um * 1e-6,
+        models_dir=args.models,
+        machine=machine,
+        run=args.run,
+        seed=args.seed,
+        contours=args.contour,
+        progress=progress,
+    )
+    if progress is not None:
+        progress.close()
+    written = write_result(result, args.output, part) if args.output else []
+    if args.plot:
+        from precomp.plots import plot_optimization
+
+        plot_optimization(result, part, args.plot, tol_um=args.tol_um)
+    if args.json:
+        print_json(result.to_json())
+    else:
+        _print_table(result, written)
+    if not result.success:
+        print("precomp: warning: only a best-found trajectory (flagged in its metadata) was made", file=sys.stderr)
+        return 1
+    return 0
+
+
+class _Progress:
+    """Status lines on stderr: one overwritten line on a terminal, else at most one line per ``every_s``."""
+
+    def __init__(self, every_s: float = 5.0) -> None:
+        self.tty = sys.stderr.isatty()
+        self.every_s = every_s
+        self.last = -float("inf")
+        self.pending = ""
+
+    def __call__(self, message: str) -> None:
+        import time
+
+        if self.tty:
+            sys.stderr.write("\r\033[K" + message[:150])
+            sys.stderr.flush()
+            return
+        now = time.monotonic()
+        self.pending = message
+        if now - self.last >= self.every_s or "iteration" not in message:
+            sys.stderr.write(message + "\n")
+            self.last, self.pending = now, ""
+
+    def close(self) -> None:
+        """End the status line."""
+        if self.tty:
+            sys.stderr.write("\n")
+
+
+def _print_table(result: object, written: list) -> None:
+    """Human-readable summary per contour."""
+    for c in result.contours:  # type: ignore[attr-defined]
+        p = c.predicted.to_um_dict()
+        line = f"{c.contour}: time {c.time_s:.3f} s  predicted L1 {p['l1_um']:.1f}  L2 {p['l2_um']:.1f}"
+        print(line + f"  L∞ {p['linf_um']:.1f} µm" + ("  [best found]" if c.best_found else ""))
+        if c.measured is not None:
+            m, b, imp = c.measured.to_um_dict(), c.baseline.to_um_dict(), c.improvement_pct
+            print(f"  measured  L1 {m['l1_um']:.1f}  L2 {m['l2_um']:.1f}  L∞ {m['linf_um']:.1f} µm")
+            print(f"  baseline  L1 {b['l1_um']:.1f}  L2 {b['l2_um']:.1f}  L∞ {b['linf_um']:.1f} µm (same time)")
+            print(f"  improvement  L1 {imp['l1']:.1f} %  L2 {imp['l2']:.1f} %  L∞ {imp['linf']:.1f} %")
+    solve = result.solve_s  # type: ignore[attr-defined]
+    print(f"solve: stage 1 {solve['stage1']:.1f} s, stage 2 {solve['stage2']:.1f} s")
+    for path in written:
+        print(f"wrote {path}")

@@ -144,3 +144,14 @@ def expand_data_paths(items: Iterable[str | Path], suffix: str = ".mcap") -> lis
     if not out:
         raise PrecompError("no data files given")
     return out
+
+
+def default_models_dir() -> Path:
+    """The shipped models: ``models/`` of a source checkout, else the copy bundled in the wheel."""
+    import precomp
+
+    root = Path(precomp.__file__).resolve().parent
+    for candidate in (root.parent / "models", root / "_bundled" / "models"):
+        if (candidate / "metadata.json").is_file():
+            return candidate
+    return root.parent / "models"
