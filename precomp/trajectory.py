@@ -299,7 +299,5 @@ def uniform_rate(t: np.ndarray, what: str, rtol: float = 1e-3) -> float:
     bad = np.abs(dt - dt0) > rtol * dt0
     if bad.any():
         k = int(np.argmax(bad))
-        raise PrecompError(
-            f"{what}: non-uniform time at row {k + 1}: step {dt[k]:.6g} s, expected {dt0:.6g} s"
-        )
+        raise PrecompError(f"{what}: non-uniform time at row {k + 1}: step {dt[k]:.6g} s, expected {dt0:.6g} s")
     return 1.0 / dt0

@@ -40,8 +40,10 @@ def test_optimize_writes_a_reference_within_the_limits_and_runs_it(models, part,
     from precomp.machine import load_machine
 
     out = tmp_path / "opt.npz"
-    code = main(["optimize", str(part), "--amax", "1", "--tol-um", "50", "--models", str(models)]
-                + ["-o", str(out), "--run", "--json", "--quiet"])
+    code = main(
+        ["optimize", str(part), "--amax", "1", "--tol-um", "50", "--models", str(models)]
+        + ["-o", str(out), "--run", "--json", "--quiet"]
+    )
     captured = capsys.readouterr()
     report = json.loads(captured.out)
     assert code in (0, 1)  # 1: only a best-found trajectory (small models), flagged
