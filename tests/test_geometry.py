@@ -413,3 +413,20 @@ def test_import_stays_light() -> None:
     code = f"import sys, precomp.geometry; print(sorted(m for m in {heavy} if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+@pytest.mark.parametrize("case", list(BAD_INPUTS))
+def test_bad_input_through_the_cli_is_exit_2_with_one_line(
+    case: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from precomp.cli import main
+
+    data, pattern = BAD_INPUTS[case]
+    f = tmp_path / "bad.svg"
+    f.write_bytes(data)
+    out = tmp_path / "ref.csv"
+    assert main(["baseline", str(f), "--time", "1", "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("precomp: error: ")
+    assert re.search(pattern, err), err
+    assert not out.exists()
