@@ -48,3 +48,13 @@ def _default_mode() -> int:
     umask = os.umask(0)
     os.umask(umask)
     return 0o666 & ~umask
+
+
+def write_json(path: str | os.PathLike, obj: object) -> Path:
+    """Write ``obj`` as JSON to ``path`` atomically; returns the path."""
+    import json
+
+    path = Path(path)
+    with atomic_write(path, "w") as fh:
+        json.dump(obj, fh)
+    return path

@@ -191,12 +191,9 @@ class HybridModel:
 
     def save(self, path: str | Path) -> Path:
         """Write the model as JSON (temporary name, then renamed)."""
-        from precomp._files import atomic_write
+        from precomp._files import write_json
 
-        path = Path(path)
-        with atomic_write(path, "w") as fh:
-            json.dump(self.to_dict(), fh)
-        return path
+        return write_json(path, self.to_dict())
 
     @classmethod
     def load(cls, path: str | Path) -> HybridModel:

@@ -61,6 +61,21 @@ class Machine(ABC):
                 raise LimitViolation(f"reference refused: {v.describe()}")
         return found
 
+    def run_meta(self, seed: int, limiter: Any, violations: list[Violation], **extra: Any) -> dict[str, Any]:
+        """The provenance every run records: machine, preset hash, seed, precomp version, limiter activity."""
+        from precomp import __version__
+
+        return {
+            "machine": self.name,
+            "preset_hash": self.preset_hash,
+            "seed": int(seed),
+            "precomp_version": __version__,
+            "limiter_active": bool(limiter.any()),
+            "limiter_samples": int(limiter.sum()),
+            "violations": [v.describe() for v in violations],
+            **extra,
+        }
+
     @abstractmethod
     def run(self, reference: Trajectory, seed: int = 0) -> Run:
         """Execute ``reference`` and return the measured run (deterministic for a seed)."""

@@ -259,7 +259,6 @@ class FeedDrive(Machine):
         velocity mode (u = feedforward only, e.g. for identifying the velocity loop); the reference is then
         only checked against the workspace and logged.
         """
-        from precomp import __version__
 
         if tuple(reference.axes) != self.axes:
             raise PrecompError(f"{self.name}: reference has axes {reference.axes}, machine has {self.axes}")
@@ -280,22 +279,18 @@ class FeedDrive(Machine):
         z0 = self._settled(p, float(r_c[0]))
         out = K.simulate(r_c, vff, aff, noise, p, self._phi, self._gam, self.substeps, z0)
         measured = self._sample(out[:, K.O_XL_MEAS], t_c, reference)
-        meta = {
-            "machine": self.name,
-            "preset_hash": self.preset_hash,
-            "seed": int(seed),
-            "precomp_version": __version__,
-            "limiter_active": bool(active.any()),
-            "limiter_samples": int(active.sum()),
-            "violations": [v.describe() for v in violations],
-            "controller_rate_hz": self.control_rate_hz,
-            "substeps": self.substeps,
-            "position_feedback": self.position_feedback,
-            "position_loop": bool(position_loop),
-            "internal_feedforward": internal,
-            "external_feedforward": velocity_feedforward is not None,
-            "friction_scale": float(p[K.P_FC] / self._params[K.P_FC]) if self._params[K.P_FC] else 1.0,
-        }
+        meta = self.run_meta(
+            seed,
+            active,
+            violations,
+            controller_rate_hz=self.control_rate_hz,
+            substeps=self.substeps,
+            position_feedback=self.position_feedback,
+            position_loop=bool(position_loop),
+            internal_feedforward=internal,
+            external_feedforward=velocity_feedforward is not None,
+            friction_scale=float(p[K.P_FC] / self._params[K.P_FC]) if self._params[K.P_FC] else 1.0,
+        )
         run = Run(reference, measured[:, None], active, meta)
         return FeedDriveRun(
             t=t_c,

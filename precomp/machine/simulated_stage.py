@@ -238,7 +238,6 @@ class SimulatedStage(Machine):
         ``core`` is "numba" (default) or "numpy" (the slow reference implementation used by tests).
         Deterministic for a seed.
         """
-        from precomp import __version__
 
         if tuple(reference.axes) != self.axes:
             raise PrecompError(f"{self.name}: reference has axes {reference.axes}, machine has {self.axes}")
@@ -269,20 +268,16 @@ class SimulatedStage(Machine):
             n_ctrl,
         )
         measured = self._sample(meas, reference)
-        meta = {
-            "machine": self.name,
-            "preset_hash": self.preset_hash,
-            "seed": int(seed),
-            "precomp_version": __version__,
-            "limiter_active": bool(active.any()),
-            "limiter_samples": int(active.sum()),
-            "violations": [v.describe() for v in violations],
-            "controller_rate_hz": self.control_rate_hz,
-            "substeps": self.substeps,
-            "core": core,
-            "friction_scale": [float(s) for s in par[:, L.FC] / self._base_params[:, L.FC]],
-            "preset": copy.deepcopy(self.preset),  # the full preset, so that a log says exactly which machine made it
-        }
+        meta = self.run_meta(
+            seed,
+            active,
+            violations,
+            controller_rate_hz=self.control_rate_hz,
+            substeps=self.substeps,
+            core=core,
+            friction_scale=[float(s) for s in par[:, L.FC] / self._base_params[:, L.FC]],
+            preset=copy.deepcopy(self.preset),  # the full preset, so that a log says exactly which machine made it
+        )
         return Run(reference, measured, active, meta)
 
     def limit(self, reference: Trajectory, needed: bool = True) -> tuple[np.ndarray, np.ndarray]:
