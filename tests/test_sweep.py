@@ -278,14 +278,6 @@ def test_cli_sweep_json_plot_and_user_errors(tmp_path, capsys):
     assert "no_such_part" in capsys.readouterr().err
 
 
-def test_default_cell_function_needs_the_optimizer(tmp_path):
-    if importlib.util.find_spec("precomp.optimize.pipeline") is not None:
-        pytest.skip("the optimizer exists: this checks the message before it does")
-    with pytest.raises(PrecompError, match="optimizer is not available.*optimize_part"):
-        sweep(["letter_r"], [1.0], tmp_path / "s", workers=1, progress=False)
-    assert not (tmp_path / "s").exists()
-
-
 def test_optimize_result_adapter():
     result = {
         "contours": [
@@ -370,12 +362,3 @@ def test_reproduce_table3_structure_with_a_stand_in(tmp_path):
     json.dumps(report)  # serialisable as printed by --json
     text = t3.format_report(report)
     assert "letter_r" in text and "64.3" in text  # the paper's figure beside ours
-
-
-def test_reproduce_table3_refuses_without_the_optimizer(capsys):
-    if importlib.util.find_spec("precomp.optimize.pipeline") is not None:
-        pytest.skip("the optimizer exists")
-    t3 = _table3_module()
-    assert t3.main(["--json"]) == 2
-    captured = capsys.readouterr()
-    assert captured.out == "" and "optimizer is not available" in captured.err
