@@ -19,6 +19,7 @@ from precomp.geometry import Contour  # noqa: E402
 from precomp.metrics import deviation  # noqa: E402
 from precomp.optimize.stage1 import (  # noqa: E402
     Stage1Error,
+    held_drift,
     load_config,
     n_points_for,
     simulate_foh,
@@ -152,14 +153,55 @@ def test_stage1_respects_the_tolerance(solved, square: Contour) -> None:
     assert np.max(np.abs(res.deviation)) > 0.9 * MU
 
 
-def test_stage1_starts_and_ends_at_rest(solved) -> None:
+def test_stage1_starts_at_rest_and_settles_within_tolerance(solved) -> None:
     lti = toy_lti()
-    for k in (0, -1):
-        zdot = lti.A @ solved.z[k] + lti.B @ solved.r[k]
-        assert np.max(np.abs(zdot)) < 1e-6 * np.max(np.abs(lti.B @ solved.r[k]))
+    model = (lti.A, lti.B, lti.C, lti.D)
+    zdot = lti.A @ solved.z[0] + lti.B @ solved.r[0]
+    assert np.max(np.abs(zdot)) < 1e-6 * np.max(np.abs(lti.B @ solved.r[0]))
     # the gamma at the first/last point is on the contour's start
     assert np.allclose(solved.gamma[0], solved.xy[0], atol=MU)
     assert np.allclose(solved.gamma[-1], solved.xy[0], atol=MU)
+    # input held after the end: the output comes to rest within μ of the last point and stays there on
+    # the way (checked exactly on a fine grid, not only at the NLP's settle samples)
+    times = np.linspace(0.0, 0.5, 2001)
+    drift = held_drift(model, solved.z[-1], solved.r[-1], times)
+    assert np.max(np.abs(drift - solved.xy[-1])) <= MU * 1.01
+    steady = held_drift(model, solved.z[-1], solved.r[-1], np.array([50.0]))[0]
+    assert np.max(np.abs(steady - solved.xy[-1])) <= MU * 1.01
+    assert np.max(np.abs(drift[-1] - steady)) < 1e-3 * MU
+
+
+def test_stage1_end_condition_rest_stops_all_states(square: Contour) -> None:
+    lti = toy_lti()
+    res = solve_stage1(lti, square, a_max=1.0, v_max=1.5, tol_m=MU, n_points=120, config={"end_condition": "rest"})
+    zdot = lti.A @ res.z[-1] + lti.B @ res.r[-1]
+    assert np.max(np.abs(zdot)) < 1e-6 * np.max(np.abs(lti.B @ res.r[-1]))
+
+
+def test_stage1_slow_mode_near_a_zero_settles_quickly() -> None:
+    """A slow pole almost cancelled by a zero (as in the identified model): 'settle' converges and ends no
+    slower than the kinematic law; the output drift after the end stays within μ."""
+    base = toy_lti()
+    # per axis: the 2nd-order loop in series with (s + 0.97 p)/(0.97 (s + p)), p = 2π·6 rad/s (DC gain 1)
+    p = 2 * np.pi * 6.0
+    A = np.zeros((6, 6))
+    B = np.zeros((6, 2))
+    C = np.zeros((2, 6))
+    A[:4, :4], C[:, :4] = base.A, base.C
+    for i in range(2):
+        A[4 + i, 4 + i] = -p
+        B[4 + i, i] = 1.0
+        # u_loop = (1/0.97) r + (p (0.97 - 1)/0.97) w with w' = -p w + r: gain (s + 0.97p)/(0.97 (s + p))
+        B[:4, i] = base.B[:, i] / 0.97
+        A[:4, 4 + i] = base.B[:, i] * p * (0.97 - 1) / 0.97
+    lti = ToyLTI(A, B, C, np.zeros((2, 2)))
+    model = (A, B, C, lti.D)
+    square = rounded_square()
+    res = solve_stage1(lti, square, a_max=1.0, v_max=1.5, tol_m=MU, n_points=120)
+    assert res.success and res.T_s <= res.guess_T_s * (1 + 1e-6)
+    assert res.iterations < 100
+    drift = held_drift(model, res.z[-1], res.r[-1], np.linspace(0.0, 1.0, 2001))
+    assert np.max(np.abs(drift - res.xy[-1])) <= MU * 1.01
 
 
 def test_stage1_output_respects_velocity_and_acceleration(square: Contour) -> None:
@@ -256,8 +298,11 @@ def test_stage1_retries_other_initial_guesses_and_keeps_the_fastest(square: Cont
     """With retry_slower_than below 1 every attempt counts as 'slow': all guess states run, the best is kept."""
     lti = toy_lti()
     single = {}
-    for state in ("simulate", "static", "inverse"):
+    defaults = load_config()
+    for state in (defaults.guess_state, *defaults.retry_guess_states):
         cfg = {"guess_state": state, "retry_guess_states": []}
+        if state != defaults.guess_state:  # retries change the barrier strategy too
+            cfg |= {"mu_strategy": defaults.retry_mu_strategy, "mu_init": 0.1}
         single[state] = solve_stage1(lti, square, a_max=1.0, v_max=1.5, tol_m=MU, n_points=120, config=cfg)
         assert single[state].success
     messages: list[str] = []
@@ -276,3 +321,20 @@ def test_stage1_retries_other_initial_guesses_and_keeps_the_fastest(square: Cont
     assert res.iterations == sum(r.iterations for r in single.values())
     assert sum("retrying" in m for m in messages) == 2
     assert any("IPOPT iteration" in m for m in messages)
+
+
+def test_stage1_paper_operator_bounds_turning_only(square: Contour) -> None:
+    """The paper's (8j) operator, (γ_{k+1} - 2γ_k + γ_{k-1}) / (Δτ_{k-1} Δτ_k), holds at a_max, but on points
+    equally spaced in arc length it does not see speeding up along the path: faster than the chord operator,
+    whose (true) accelerations it then exceeds."""
+    from precomp.optimize.stage1 import paper_acceleration
+
+    lti = toy_lti()
+    chord = solve_stage1(lti, square, a_max=1.0, v_max=1.5, tol_m=MU, n_points=120)
+    paper = solve_stage1(
+        lti, square, a_max=1.0, v_max=1.5, tol_m=MU, n_points=120, config={"acceleration_operator": "paper"}
+    )
+    assert paper.success and paper.meta["acceleration_operator"] == "paper"
+    assert np.max(paper_acceleration(paper.gamma, paper.dtau)) <= 1.0 * (1 + 1e-6)
+    assert paper.T_s < 0.9 * chord.T_s
+    assert np.max(np.abs(paper.acceleration)) > 1.5

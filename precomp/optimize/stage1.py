@@ -6,7 +6,11 @@ velocity v_k (lifted, v_k·Δτ_k = γ_{k+1} - γ_k, so |v| ≤ v_max are bounds
 |v_k - v_{k-1}| ≤ a_max·(Δτ_{k-1} + Δτ_k)/2 is linear). The output γ_k = C z_k + D r_k is written in the
 local frame of eq. (6–7) (rotation by the tangent angle α_k): its tangential component is zero and
 |normal| ≤ μ_k. The dynamics are RK4 of the continuous model with step Δτ_k (sub-steps, input linear
-inside the interval). Cost: Σ Δτ_k + the smoothness term of r (optimize.toml). CasADi Opti, vectorised
+inside the interval). Start at rest; at the end, with the input held, the output must settle within μ of the
+last point (``end_condition``; all states at rest is an option). The acceleration operator is the chord one
+by default, the paper's literal (8j) as an option (``acceleration_operator``; why in optimize.toml).
+Initial guess: the kinematic time law with the model inverse along it (nearly feasible), solved with a
+monotone barrier from a small μ. Cost: Σ Δτ_k + the smoothness term of r (optimize.toml). CasADi Opti, vectorised
 MX (one mapped RK4 function over all intervals), IPOPT with the exact Hessian and MUMPS; variables are
 scaled to O(1) (positions in mm from the contour's centre, time in units of the typical step).
 
@@ -57,17 +61,23 @@ class Stage1Config:
     squaring_from: int = 24
     smooth_weight_s: float = 0.05
     end_at_rest: bool = True
+    end_condition: str = "settle"
+    settle_samples: int = 16
+    settle_span: float = 8.0
+    acceleration_operator: str = "chord"
     guess_state: str = "simulate"
     guess_smooth: float = 1e-4
     retry_slower_than: float = 1.5
     retry_guess_states: tuple[str, ...] = ("static", "inverse")
     timelaw_margin: float = 0.02
-    max_iter: int = 1000
+    max_iter: int = 300
     tol: float = 1e-6
     acceptable_tol: float = 1e-4
     linear_solver: str = "mumps"
     print_level: int = 0
-    mu_strategy: str = "adaptive"
+    mu_strategy: str = "monotone"
+    mu_init: float = 1e-4
+    retry_mu_strategy: str = "adaptive"
     deviation_rtol: float = 1e-3
     limit_margin: float = 1e-4
     ipopt_extra: dict[str, Any] = field(default_factory=dict)
@@ -92,6 +102,10 @@ def load_config(config: Stage1Config | dict[str, Any] | None = None) -> Stage1Co
     for state in (cfg.guess_state, *cfg.retry_guess_states):
         if state not in ("inverse", "static", "simulate"):
             raise PrecompError(f"stage 1: guess states are 'simulate', 'static' or 'inverse', got {state!r}")
+    if cfg.end_condition not in ("settle", "rest"):
+        raise PrecompError(f"stage 1: end_condition is 'settle' or 'rest', got {cfg.end_condition!r}")
+    if cfg.acceleration_operator not in ("chord", "paper"):
+        raise PrecompError(f"stage 1: acceleration_operator is 'chord' or 'paper', got {cfg.acceleration_operator!r}")
     if cfg.rk4_substeps < 1 or cfg.min_points < 3 or cfg.max_points < cfg.min_points:
         raise PrecompError("stage 1: need rk4_substeps >= 1 and 3 <= min_points <= max_points")
     return cfg
@@ -364,6 +378,44 @@ def _sample_path(
     return _Path(s, xy, tan, nrm, np.full(n_points, tol_m), length / (n_points - 1), a, v, box)
 
 
+def settle_times(A: np.ndarray, cfg: Stage1Config) -> np.ndarray:
+    """Times (s) after the last point at which the held-input drift is checked: ``settle_samples`` log-spaced
+    from 1/ρ(A) to ``settle_span`` slowest time constants."""
+    lam = np.abs(np.linalg.eigvals(A).real)
+    return np.geomspace(
+        1.0 / float(np.max(np.abs(np.linalg.eigvals(A)))),
+        cfg.settle_span / float(lam.min()),
+        max(cfg.settle_samples, 1),
+    )
+
+
+def settle_maps(model: tuple[np.ndarray, ...], times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Output drift after the last point with the input held: e(t_j) = Ez_j z + Er_j r, as (J, 2, n), (J, 2, 2).
+
+    With r held, γ(t) = C e^{At}(z - z_ss) + G0 r, z_ss = -A⁻¹B r, so γ(t) - G0 r = C e^{At}(z + A⁻¹B r).
+    """
+    from scipy.linalg import expm
+
+    A, B, C, _ = model
+    AiB = np.linalg.solve(A, B)
+    Ez = np.stack([C @ expm(A * t) for t in times])
+    return Ez, Ez @ AiB
+
+
+def held_drift(model: tuple[np.ndarray, ...], z: np.ndarray, r: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Output (J, 2) m at ``times`` after the last point, input held at ``r`` from state ``z`` (exact)."""
+    A, B, C, D = model
+    Ez, Er = settle_maps(model, times)
+    G0 = D - C @ np.linalg.solve(A, B)
+    return Ez @ z + Er @ r + G0 @ r
+
+
+def paper_acceleration(gamma: np.ndarray, dtau: np.ndarray) -> np.ndarray:
+    """|∂²γ_k| (N-2, 2) m/s² with the paper's operator (γ_{k+1} - 2γ_k + γ_{k-1}) / (Δτ_{k-1} Δτ_k), eq. (8j)."""
+    d2 = gamma[2:] - 2 * gamma[1:-1] + gamma[:-2]
+    return np.abs(d2) / (dtau[:-1] * dtau[1:])[:, None]
+
+
 def _foh_matrices(A: np.ndarray, B: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact first-order-hold discretization per step h (K,): z+ = Φ z + P r_0 + Q r_1, as (K, ...) arrays."""
     from scipy.linalg import expm
@@ -412,25 +464,41 @@ def _inverse_guess(
             -(sp.block_diag(list(P), format="csr") @ sel0_r) - sp.block_diag(list(Q), format="csr") @ sel1_r,
         ]
     )
-    rest_rows = [0] + ([N - 1] if cfg.end_at_rest else [])
-    rest = []
-    for k in rest_rows:
-        ez = sp.csr_matrix((n, nz))
-        ez = sp.hstack([sp.csr_matrix((n, k * n)), sp.csr_matrix(A_s), sp.csr_matrix((n, (N - 1 - k) * n))])
-        er = sp.hstack([sp.csr_matrix((n, k * 2)), sp.csr_matrix(B_s), sp.csr_matrix((n, (N - 1 - k) * 2))])
-        rest.append(sp.hstack([ez, er]))
-    E = sp.vstack([dyn, *rest], format="csr")
+
+    def at_point(k: int, mz: np.ndarray, mr: np.ndarray) -> Any:
+        """Rows acting on (z_k, r_k) only."""
+        rows = mz.shape[0]
+        ez = sp.hstack([sp.csr_matrix((rows, k * n)), sp.csr_matrix(mz), sp.csr_matrix((rows, (N - 1 - k) * n))])
+        er = sp.hstack([sp.csr_matrix((rows, k * 2)), sp.csr_matrix(mr), sp.csr_matrix((rows, (N - 1 - k) * 2))])
+        return sp.hstack([ez, er])
+
+    rest = [at_point(0, A_s, B_s)]
+    rest_rhs = [np.zeros(n)]
     w_track = L / path.mu.max()
+    extra_w, extra_y = [], []
+    if cfg.end_at_rest and cfg.end_condition == "rest":
+        rest.append(at_point(N - 1, A_s, B_s))
+        rest_rhs.append(np.zeros(n))
+    elif cfg.end_at_rest:
+        # settle: the output with the input held after the end (its steady state included) is kept near
+        # the last point, as tracking terms
+        G0 = D - C @ np.linalg.solve(A, B)
+        Ez, Er = settle_maps(model, settle_times(A, cfg))
+        target = ((path.xy[-1] - G0 @ scale.c) / L) * w_track
+        for ez, er in [*zip(Ez, Er, strict=True), (np.zeros((2, n)), np.zeros((2, 2)))]:
+            extra_w.append(at_point(N - 1, ez * Sz[None, :] / L, er + G0) * w_track)
+            extra_y.append(target)
+    E = sp.vstack([dyn, *rest], format="csr")
     track = sp.hstack([sp.kron(sp.eye(N), C_s), sp.kron(sp.eye(N), D)]) * w_track
     y_track = ((path.xy - scale.c) / L - g_off).reshape(-1) * w_track
     d2 = sp.diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(N - 2, N))
     w_smooth = math.sqrt(cfg.guess_smooth) * (L / path.spacing) / 0.01
     smooth = sp.hstack([sp.csr_matrix((2 * (N - 2), nz)), sp.kron(d2, sp.eye(2)) * w_smooth])
-    W = sp.vstack([track, smooth], format="csr")
-    y = np.concatenate([y_track, np.zeros(2 * (N - 2))])
+    W = sp.vstack([track, smooth, *extra_w], format="csr")
+    y = np.concatenate([y_track, np.zeros(2 * (N - 2)), *extra_y])
     H = (W.T @ W).tocsc()
     kkt = sp.bmat([[H, E.T], [E, None]], format="csc")
-    rhs = np.concatenate([W.T @ y, np.zeros(E.shape[0])])
+    rhs = np.concatenate([W.T @ y, np.zeros(dyn.shape[0]), *rest_rhs])
     x = spsolve(kkt, rhs)
     if not np.all(np.isfinite(x)):
         raise PrecompError(
@@ -552,7 +620,15 @@ def _solve_nlp(
 
     # acceleration (8j), linear: |v_k - v_{k-1}| <= a (Δτ_{k-1} + Δτ_k)/2, rest at the ends
     K = ca.DM((path.vmax / (path.a * T0)).reshape(2, 1))
-    if M > 2:
+    if M > 2 and cfg.acceleration_operator == "paper":
+        # the paper's operator (γ_{k+1} - 2γ_k + γ_{k-1}) / (Δτ_{k-1} Δτ_k): on points equally spaced in arc
+        # length it sees the path's turning only, not the tangential acceleration (see optimize.toml)
+        Ka = ca.DM((L / (path.a * T0 * T0)).reshape(2, 1))
+        d2 = ca.repmat(Ka, 1, M - 2) * (G[:, 2:] - 2 * G[:, 1:-1] + G[:, :-2])
+        prod = ca.repmat(DT[:, :-1] * DT[:, 1:], 2, 1)
+        opti.subject_to(ca.vec(d2 - prod) <= 0)
+        opti.subject_to(ca.vec(-d2 - prod) <= 0)
+    elif M > 2:
         dV = ca.repmat(K, 1, M - 2) * (V[:, 1:] - V[:, :-1])
         half = ca.repmat(0.5 * (DT[:, :-1] + DT[:, 1:]), 2, 1)
         opti.subject_to(ca.vec(dV - half) <= 0)
@@ -567,7 +643,23 @@ def _solve_nlp(
     opti.subject_to(opti.bounded(-first_half, first, first_half))
     if bnd.end_at_rest:
         opti.subject_to(opti.bounded(-0.5 * DT[0, -1], K * V[:, -1], 0.5 * DT[0, -1]))
-        opti.subject_to(ca.mtimes(ca.DM(A_h), Z[:, -1]) + ca.mtimes(ca.DM(B_h), R[:, -1]) == 0)
+        if cfg.end_condition == "rest":
+            opti.subject_to(ca.mtimes(ca.DM(A_h), Z[:, -1]) + ca.mtimes(ca.DM(B_h), R[:, -1]) == 0)
+        else:
+            # settle: with r held after the last point the output comes to rest on it and, on the way, stays
+            # within μ of it in the local frame (all states at rest would also pin slow modes the output hardly
+            # sees, e.g. a pole next to a zero, at the price of a long stop)
+            # (the steady state, t = ∞, is one of the samples: Ez = Er = 0 there)
+            G0 = D - C @ np.linalg.solve(A, B)
+            Ez, Er = settle_maps(model, settle_times(A, cfg))
+            Ez = np.concatenate([Ez, np.zeros((1, *Ez.shape[1:]))])
+            Er = np.concatenate([Er, np.zeros((1, 2, 2))])
+            frame = np.vstack([tan[-1], nrm[-1]]) * (L / mu[-1])
+            Mz = np.vstack([frame @ ez * Sz[None, :] / L for ez in Ez])
+            Mr = np.vstack([frame @ (er + G0) for er in Er])
+            off = np.tile(frame @ ((G0 @ scale.c - path.xy[idx[-1]]) / L), len(Ez))
+            drift = ca.mtimes(ca.DM(Mz), Z[:, -1]) + ca.mtimes(ca.DM(Mr), R[:, -1]) + ca.DM(off)
+            opti.subject_to(opti.bounded(-1, drift, 1))
     if bnd.min_last_dtau is not None:
         opti.subject_to(DT[0, -1] >= bnd.min_last_dtau / T0)
 
@@ -609,6 +701,7 @@ def _solve_nlp(
         "ipopt.acceptable_tol": cfg.acceptable_tol,
         "ipopt.linear_solver": cfg.linear_solver,
         "ipopt.mu_strategy": cfg.mu_strategy,
+        "ipopt.mu_init": cfg.mu_init,
         "ipopt.hessian_approximation": "exact",
         **{f"ipopt.{k}": v for k, v in cfg.ipopt_extra.items()},
     }
@@ -704,7 +797,14 @@ def _assemble(
         windows=windows,
         guess_T_s=guess_T,
         message=message,
-        meta={"a_max_m_s2": path.a.tolist(), "v_max_m_s": path.vmax.tolist(), "spacing_m": path.spacing},
+        meta={
+            "a_max_m_s2": path.a.tolist(),
+            "v_max_m_s": path.vmax.tolist(),
+            "spacing_m": path.spacing,
+            "acceleration_operator": cfg.acceleration_operator,
+            "paper_acceleration_max_m_s2": paper_acceleration(gamma, dtau).max(axis=0).tolist() if positive else [],
+            "chord_acceleration_max_m_s2": np.abs(acc).max(axis=0).tolist(),
+        },
     )
 
 
@@ -780,8 +880,10 @@ def solve_stage1(
             if progress is not None:
                 progress(f"stage 1: {best.message}; retrying from the {state!r} initial guess")
             guess, _ = _initial_guess(path, model, replace(cfg, guess_state=state))
+        # a retry also changes the barrier strategy (the default is tuned for a nearly feasible start)
+        run_cfg = cfg if attempt == 0 else replace(cfg, mu_strategy=cfg.retry_mu_strategy, mu_init=0.1)
         sol, info = _solve_nlp(
-            path, idx, model, scale, guess, _Boundary(end_at_rest=cfg.end_at_rest), cfg, guess_T, progress
+            path, idx, model, scale, guess, _Boundary(end_at_rest=cfg.end_at_rest), run_cfg, guess_T, progress
         )
         result = _assemble(
             path,
