@@ -185,9 +185,9 @@ def optimize_contour(
         raise PrecompError(f"{contour.name}: no trajectory within the machine's limits ({violations[0].describe()})")
     gamma = s2.gamma if s2.success else np.column_stack([anns[a].predict(ref.r[:, a]) for a in range(2)])
     predicted = l1_l2_linf(Trajectory(gamma, rate_hz=rate_hz), contour)
-    best_found = bool(notes) or not s1.success
-    if predicted.linf_m > tol_m * 1.0001:
+    if predicted.linf_m > tol_m * 1.001:  # the tolerance is an exact penalty in stage 2, so it can be missed
         notes.append(f"predicted L∞ {predicted.linf_m * 1e6:.1f} µm exceeds the tolerance {tol_m * 1e6:.1f} µm")
+    best_found = bool(notes) or not s1.success
     message = "; ".join(notes) if notes else "ok"
     ref = ref.with_meta(best_found=best_found, tol_m=tol_m, a_max_m_s2=a_max, v_max_m_s=v_max, message=message)
     return ContourResult(

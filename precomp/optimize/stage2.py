@@ -927,8 +927,10 @@ def _solve(
     if lower_bound:
         from precomp.optimize.qp import solve_output_qp
 
-        qp = solve_output_qp(tgt, al, tol, v_out, a_out, limits.position_m, rate_hz, cfg.penalty_per_um)
-        lb = qp.objective
+        try:
+            lb = solve_output_qp(tgt, al, tol, v_out, a_out, limits.position_m, rate_hz, cfg.penalty_per_um).objective
+        except PrecompError:  # the bound is a diagnostic: a solver that does not converge must not stop stage 2
+            lb = math.nan
 
     wins = windows(pb.M, cfg)
     r = r_init.copy()
