@@ -48,6 +48,15 @@ CASES: dict[str, dict[str, Any]] = {
         "settings": {"part": "letter_r", "time_s": 0.807, "seed": 0, "preset": "xy_linear_motor"},
         "tolerance": DEFAULT_TOLERANCE,
     },
+    "optimized_short": {
+        "description": (
+            "The optimizer (stage 1 + stage 2, shipped models) on tests/regression/short_part.svg at a_max 3, "
+            "tolerance 20 µm, run on the default simulated stage, seed 0: guards the models and both solvers."
+        ),
+        "measure": "precomp.regression:measure_optimized_short",
+        "settings": {"part": "short_part.svg", "a_max": 3.0, "tol_um": 20.0, "seed": 0},
+        "tolerance": DEFAULT_TOLERANCE,
+    },
 }
 
 
@@ -98,18 +107,20 @@ def measure_optimized_short(
     from precomp import __version__
     from precomp.sweep import CellSpec, callable_name, resolve_part_path, run_cell
 
-    path = resolve_part_path(part)
+    path = Path(REGRESSION_DIR) / part if (Path(REGRESSION_DIR) / part).is_file() else resolve_part_path(part)
     spec = CellSpec(path.stem, str(path), contour, a_max, tol_um * 1e-6, models_dir, seed, preset, (),
                     callable_name(run_cell))  # fmt: skip
     cell = run_cell(spec)
     opt, base = cell["optimized"], cell["baseline"]
     return {
-        "metrics": {
-            **{k: float(opt[k]) for k in ("l1_um", "l2_um", "linf_um")},
+        "metrics": {k: float(opt[k]) for k in ("l1_um", "l2_um", "linf_um")},
+        "info": {
             "time_s": float(cell["time_s"]),
             "improvement_l2_pct": 100.0 * (1.0 - float(opt["l2_um"]) / float(base["l2_um"])),
+            "baseline": dict(base),
+            "solve_s": dict(cell.get("solve_s", {})),
+            "precomp_version": __version__,
         },
-        "info": {"baseline": dict(base), "solve_s": dict(cell.get("solve_s", {})), "precomp_version": __version__},
     }
 
 

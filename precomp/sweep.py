@@ -39,7 +39,6 @@ from __future__ import annotations
 import csv
 import functools
 import importlib
-import inspect
 import io
 import json
 import math
@@ -275,15 +274,14 @@ def cell_from_optimize_result(result: Any, contour: int, only_contour: bool) -> 
         "optimized": entry["measured"],
         "baseline": entry["baseline"],
         "solve_s": result.get("solve_s", {}),
-        "info": {"predicted": entry.get("predicted"), "flags": entry.get("flags")},
+        "info": {"predicted": entry.get("predicted"), "best_found": entry.get("best_found")},
     }
 
 
 def run_cell(spec: CellSpec) -> dict[str, Any]:
     """The default cell: optimize with ``precomp.optimize.pipeline.optimize_part`` and run it with its baseline.
 
-    Calls ``optimize_part(part_path, a_max=, tol_m=, models_dir=, run=True, seed=)`` (and ``contour=`` when the
-    function accepts it; otherwise it optimizes every contour of the part and the cell's is picked).
+    Calls ``optimize_part(part_path, a_max=, tol_m=, models_dir=, run=True, seed=, contours=[contour])``.
     """
     optimize_part = _optimizer()
     kwargs: dict[str, Any] = {
@@ -293,10 +291,7 @@ def run_cell(spec: CellSpec) -> dict[str, Any]:
         "run": True,
         "seed": spec.seed,
     }
-    only_contour = "contour" in inspect.signature(optimize_part).parameters
-    if only_contour:
-        kwargs["contour"] = spec.contour
-    return cell_from_optimize_result(optimize_part(spec.part_path, **kwargs), spec.contour, only_contour)
+    return cell_from_optimize_result(optimize_part(spec.part_path, contours=[spec.contour], **kwargs), 0, True)
 
 
 def execute_cell(cell_fn: Callable[[CellSpec], Mapping[str, Any]], spec: CellSpec, in_worker: bool = False) -> dict:
