@@ -309,3 +309,22 @@ def test_validate_models_reports_table_2a(tmp_path):
         cell = report["geometries"]["ann"][axis]
         assert np.isfinite(cell["mean_um"]) and cell["std_um"] > 0
     assert report["geometries"] == report["geometries_by_amax"]["1"]
+
+
+def test_training_series_are_the_limited_setpoints_where_the_limiter_acted():
+    from precomp.machine import load_machine
+
+    machine = load_machine("xy_linear_motor")
+    n = 200
+    r = np.zeros((n, 2))
+    r[20:, 0] = 0.3 / RATE * np.arange(n - 20)  # a 0.3 m/s velocity step on x: 120 m/s² > the 40 m/s² limit
+    run = machine.run(Trajectory(r, RATE), seed=1)
+    assert run.limiter.any()
+    limited = machine.limit(run.reference)[0]
+    assert np.max(np.abs(limited[:, 0] - r[:, 0])) > 1e-5  # the limiter changed the setpoints
+    ref, meas = ann.axis_series(run, "x")
+    np.testing.assert_array_equal(ref, limited[:, 0])
+    np.testing.assert_array_equal(meas, run.measured[:, 0])
+    np.testing.assert_array_equal(ann.axis_series(run, "x", limited=False)[0], r[:, 0])
+    calm = _run(300, 3)  # the limiter never acted: the reference itself
+    np.testing.assert_array_equal(ann.axis_series(calm, "y")[0], calm.reference.r[:, 1])

@@ -133,9 +133,49 @@ def axis_index(axis: str | int, axes: Sequence[str]) -> int:
     return list(axes).index(axis)
 
 
-def axis_series(run: Run, axis: str | int, rate_hz: float = 400.0) -> tuple[np.ndarray, np.ndarray]:
+_LIMITER_MACHINES: dict[str, Any] = {}
+
+
+def setpoints(run: Run) -> np.ndarray:
+    """What the closed loop received (N × axes, m): the reference after the machine's setpoint limiter.
+
+    Where the limiter never acted (``run.limiter`` all False) this is the reference itself. Otherwise the
+    machine is rebuilt from the preset recorded in ``run.meta["preset"]`` and its ``limit`` applied (the
+    limiter is deterministic); a run without a recorded preset keeps its reference, with a warning.
+    The measured position responds to these setpoints, not to the unlimited reference: models trained
+    on the unlimited reference must learn the limiter's state too (measured: 59 / 53 µm validation std
+    instead of 11 / 8 µm with sharp, limiter-active data).
+    """
+    r = run.reference.r
+    if run.limiter is None or not np.any(run.limiter):
+        return r
+    preset = run.meta.get("preset")
+    if not isinstance(preset, dict):
+        print(
+            "warning: the setpoint limiter acted in a run without a recorded machine preset; "
+            "training on its unlimited reference",
+            file=sys.stderr,
+        )
+        return r
+    from precomp.machine import load_machine
+    from precomp.machine.presets import preset_hash
+
+    key = preset_hash(preset)
+    if key not in _LIMITER_MACHINES:
+        _LIMITER_MACHINES[key] = load_machine(preset)
+    machine = _LIMITER_MACHINES[key]
+    if not hasattr(machine, "limit"):
+        return r
+    return machine.limit(run.reference)[0]
+
+
+def axis_series(
+    run: Run, axis: str | int, rate_hz: float = 400.0, limited: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """Reference and measured position (m) of one axis of a run, resampled to ``rate_hz``.
 
+    ``limited``: the reference after the machine's setpoint limiter (:func:`setpoints`), i.e. what
+    the closed loop followed; False: the reference as commanded.
     A run recorded at an integer multiple k of ``rate_hz`` is subsampled (every k-th sample,
     starting with the first); any other rate is refused.
     """
@@ -146,7 +186,8 @@ def axis_series(run: Run, axis: str | int, rate_hz: float = 400.0) -> tuple[np.n
         raise PrecompError(
             f"run sampled at {run.reference.rate_hz:g} Hz; the ANN needs {rate_hz:g} Hz or an integer multiple"
         )
-    return run.reference.r[::k, j].copy(), run.measured[::k, j].copy()
+    r = setpoints(run) if limited else run.reference.r
+    return r[::k, j].copy(), run.measured[::k, j].copy()
 
 
 def padded(reference: np.ndarray, history: int, lag: int) -> np.ndarray:
@@ -235,6 +276,7 @@ class AxisModel:
         threads: int | None = None,
         max_time_s: float | None = None,
         stats_samples: int | None = None,
+        limited_setpoints: bool | None = None,
         progress: bool = True,
     ) -> None:
         d = load_defaults()
@@ -275,6 +317,9 @@ class AxisModel:
         self.threads = int(cfg["threads"])
         self.max_time_s = float(cfg["max_time_s"])
         self.stats_samples = int(cfg["stats_samples"])
+        self.limited_setpoints = bool(
+            d.get("limited_setpoints", True) if limited_setpoints is None else limited_setpoints
+        )
         self.device = device
         self.progress = progress
         if self.normalisation not in NORMALISATIONS:
@@ -329,8 +374,11 @@ class AxisModel:
         """Train on one axis of ``runs`` (``precomp.logs.Run``); the validation split holds out whole runs."""
         if not runs:
             raise PrecompError("no runs to train on")
-        series = [axis_series(run, axis, self.rate_hz) for run in runs]
-        self.meta = {"axis": axis if isinstance(axis, str) else runs[0].reference.axes[axis]}
+        series = [axis_series(run, axis, self.rate_hz, self.limited_setpoints) for run in runs]
+        self.meta = {
+            "axis": axis if isinstance(axis, str) else runs[0].reference.axes[axis],
+            "limited_setpoints": self.limited_setpoints,
+        }
         return self.fit_series(series, names=[_run_name(run, k) for k, run in enumerate(runs)])
 
     def fit_series(

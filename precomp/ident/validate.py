@@ -65,10 +65,18 @@ def _table(errors: dict[str, list[np.ndarray]], axes: Sequence[str]) -> dict[str
     return table
 
 
-def validation_split(models: Models, data: Sequence[str | Path], progress: bool = True) -> dict[str, Any]:
-    """(a): both models on the runs the ANN held out for validation (found by file name in ``data``)."""
-    from precomp.ident.ann import read_runs
+def validation_split(
+    models: Models, data: Sequence[str | Path], progress: bool = True, config: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """(a): both models on the runs the ANN held out for validation (found by file name in ``data``).
+
+    With ``use_limited_setpoints`` the models see each run's setpoints after the machine's limiter
+    (:func:`precomp.ident.ann.setpoints`), as the ANN was trained; runs where the limiter never acted are unchanged.
+    """
+    from precomp.ident.ann import read_runs, setpoints
     from precomp.ident.io import expand_data_paths
+
+    limited = bool((config or load_config())["geometries"].get("use_limited_setpoints", True))
 
     names = set(models.ann[models.axes[0]].validation_.get("runs", []))
     paths = [p for p in expand_data_paths(data, ".mcap") if p.name in names]
@@ -76,7 +84,7 @@ def validation_split(models: Models, data: Sequence[str | Path], progress: bool 
         raise PrecompError("none of the ANN's validation runs is in the given data")
     errors: dict[str, list[np.ndarray]] = {}
     for run in read_runs(paths, progress):
-        for model, pred in models.predict(run.reference.r).items():
+        for model, pred in models.predict(setpoints(run) if limited else run.reference.r).items():
             errors.setdefault(model, []).append(pred - run.measured)
     return _table(errors, models.axes)
 
