@@ -22,25 +22,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 from scipy.signal import butter, lfilter  # noqa: E402
 
-from precomp.ident.lti import LTIModel, SubspaceIdentifier, c2d  # noqa: E402
-
-
-def known_system() -> LTIModel:
-    """Two second-order loops (15 Hz / 0.6, 25 Hz / 0.4) with cross-coupling, DC gain scaled to I."""
-
-    def axis(f_hz: float, zeta: float) -> tuple[np.ndarray, np.ndarray]:
-        w = 2 * np.pi * f_hz
-        return np.array([[0.0, 1.0], [-w * w, -2 * zeta * w]]), np.array([0.0, w * w])
-
-    A = np.zeros((4, 4))
-    B = np.zeros((4, 2))
-    A[:2, :2], B[:2, 0] = axis(15.0, 0.6)
-    A[2:, 2:], B[2:, 1] = axis(25.0, 0.4)
-    A[1, 2], A[3, 0] = 30.0, -50.0
-    C = np.zeros((2, 4))
-    C[0, 0] = C[1, 2] = 1.0
-    G0 = -C @ np.linalg.solve(A, B)
-    return LTIModel(A, B @ np.linalg.inv(G0), C, np.zeros((2, 2)), 1 / 400.0)
+from precomp.ident.lti import LTIModel, SubspaceIdentifier, c2d, example_system  # noqa: E402
 
 
 def synthetic_runs(
@@ -69,7 +51,7 @@ def main() -> None:
     )
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    true = known_system()
+    true = example_system()
     total = int(args.minutes * 60 * args.rate_hz)
     runs = synthetic_runs(true, total, args.rate_hz, 1e-6, args.seed)
     tracemalloc.start()

@@ -21,24 +21,6 @@ RATE = 400.0
 EMPS_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "emps"
 
 
-def known_system() -> lti.LTIModel:
-    """Two cross-coupled second-order loops (15 Hz / 0.6, 25 Hz / 0.4), DC gain scaled to I."""
-
-    def axis(f_hz: float, zeta: float) -> tuple[np.ndarray, np.ndarray]:
-        w = 2 * np.pi * f_hz
-        return np.array([[0.0, 1.0], [-w * w, -2 * zeta * w]]), np.array([0.0, w * w])
-
-    A = np.zeros((4, 4))
-    B = np.zeros((4, 2))
-    A[:2, :2], B[:2, 0] = axis(15.0, 0.6)
-    A[2:, 2:], B[2:, 1] = axis(25.0, 0.4)
-    A[1, 2], A[3, 0] = 30.0, -50.0
-    C = np.zeros((2, 4))
-    C[0, 0] = C[1, 2] = 1.0
-    G0 = -C @ np.linalg.solve(A, B)
-    return lti.LTIModel(A, B @ np.linalg.inv(G0), C, np.zeros((2, 2)), 1 / RATE)
-
-
 def make_runs(
     model: lti.LTIModel, lengths: list[int], noise_m: float, seed: int
 ) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -58,7 +40,7 @@ def discrete_poles(model: lti.LTIModel, rate_hz: float = RATE) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def true_model() -> lti.LTIModel:
-    return known_system()
+    return lti.example_system(RATE)
 
 
 # --------------------------------------------------------------------------- recovery

@@ -880,3 +880,22 @@ def _refine_output_error(
         info["kept_subspace_model"] = True
         return A, B, C, D, info
     return A1, B1, C1, np.array(D1), info
+
+
+def example_system(rate_hz: float = 400.0) -> LTIModel:
+    """A known closed loop for tests and benchmarks: two cross-coupled second-order loops
+    (15 Hz / ζ 0.6 and 25 Hz / ζ 0.4), DC gain scaled to I, tagged with the data period 1 / ``rate_hz``."""
+
+    def axis(f_hz: float, zeta: float) -> tuple[np.ndarray, np.ndarray]:
+        w = 2 * np.pi * f_hz
+        return np.array([[0.0, 1.0], [-w * w, -2 * zeta * w]]), np.array([0.0, w * w])
+
+    A = np.zeros((4, 4))
+    B = np.zeros((4, 2))
+    A[:2, :2], B[:2, 0] = axis(15.0, 0.6)
+    A[2:, 2:], B[2:, 1] = axis(25.0, 0.4)
+    A[1, 2], A[3, 0] = 30.0, -50.0
+    C = np.zeros((2, 4))
+    C[0, 0] = C[1, 2] = 1.0
+    G0 = -C @ np.linalg.solve(A, B)
+    return LTIModel(A, B @ np.linalg.inv(G0), C, np.zeros((2, 2)), 1 / rate_hz)
