@@ -297,10 +297,20 @@ def shapes(
         _, path, speed, info = best
         sharp = bool(rng.random() < sc["sharp_fraction"])
         if sharp:
-            # the paper's baseline on a part: sharp corners at constant speed, starting with a velocity step
-            path = _polygon(*_sharp_polygon_args(rng, path, info))
+            # the paper's baseline on a part: constant speed, starting with a velocity step
             speed = min(_logu(rng, sc["sharp_speed_m_s"]), vcap)
-            info.update(kind="sharp_polygon", speed_m_s=round(speed, 6), fillet_m=0.0)
+            names = list(sc["sharp_weights"])
+            w = np.array([sc["sharp_weights"][k] for k in names], dtype=float)
+            sharp_kind = names[int(rng.choice(len(names), p=w / w.sum()))]
+            centre = np.asarray(info["centre_m"])
+            if sharp_kind == "contour":
+                path = random_contour(rng, centre, info["radius_m"], sc)
+            elif sharp_kind == "polygon":
+                path = _polygon(*_sharp_polygon_args(rng, path, info))
+                info["fillet_m"] = 0.0
+            else:
+                raise PrecompError(f"excite.toml: unknown sharp shape kind {sharp_kind!r} (polygon, contour)")
+            info.update(kind=f"sharp_{sharp_kind}", speed_m_s=round(speed, 6))
         if np.any(path[0] != b.p):
             move = _ruckig(
                 b.p,
@@ -321,8 +331,51 @@ def shapes(
             _traverse(b, path, speed, a_ramp, _logu(rng, sc["ramp_jerk_m_s3"]))
         drawn.append(info)
     out = b.trajectory({"excitation": "shapes", "shapes": drawn, "duration_s": b.t})
-    _verify(out, lim, position_only=any(d["kind"] == "sharp_polygon" for d in drawn))
+    _verify(out, lim, position_only=any(d["kind"] in SHARP_KINDS for d in drawn))
     return out
+
+
+SHARP_KINDS = ("sharp_polygon", "sharp_contour")
+
+
+def random_contour(
+    rng: np.random.Generator, centre: np.ndarray, radius: float, sc: dict[str, Any] | None = None
+) -> np.ndarray:
+    """A random part-like closed contour (polyline, m, last point = first) within ``radius`` (m) of ``centre``.
+
+    A star-shaped polygon (random vertex angles and radii, so convex and reflex corners both occur) whose
+    corners are each kept sharp or rounded with a random fillet radius, from tight curves that the
+    setpoint limiter must slow at speed to wide arcs: the mix of edges, corners and curves of letters.
+    ``sc``: the ``[shapes]`` table of the excitation config (default: ``excite.toml``'s).
+    """
+    sc = sc if sc is not None else load_config()["shapes"]
+    n = int(rng.integers(sc["contour_vertices"][0], sc["contour_vertices"][1] + 1))
+    ang = np.sort(rng.uniform(0, 2 * math.pi, n))
+    rad = radius * rng.uniform(sc["contour_inner_ratio"], 1.0, n)
+    verts = centre + rad[:, None] * np.column_stack([np.cos(ang), np.sin(ang)])
+    if rng.random() < 0.5:
+        verts = verts[::-1]
+    pts = [(verts[0] + verts[1]) / 2]
+    for i in range(1, n + 1):
+        prev, v, nxt = verts[i - 1], verts[i % n], verts[(i + 1) % n]
+        u_in, u_out = v - prev, nxt - v
+        l_in, l_out = float(np.linalg.norm(u_in)), float(np.linalg.norm(u_out))
+        u_in, u_out = u_in / l_in, u_out / l_out
+        turn = math.atan2(u_in[0] * u_out[1] - u_in[1] * u_out[0], float(u_in @ u_out))  # signed, rad
+        tangent_max = 0.45 * min(l_in, l_out)
+        if rng.random() < sc["contour_sharp_corner_fraction"] or abs(turn) < 1e-3:
+            pts.append(v)
+            continue
+        fillet = min(_logu(rng, sc["contour_fillet_m"]), tangent_max / math.tan(abs(turn) / 2))
+        d = fillet * math.tan(abs(turn) / 2)
+        t_in = v - d * u_in
+        left = np.array([-u_in[1], u_in[0]]) * math.copysign(1.0, turn)
+        c = t_in + fillet * left
+        a0 = math.atan2(*(t_in - c)[::-1])
+        sweep = a0 + np.linspace(0, turn, max(2, math.ceil(abs(turn) / ARC_STEP_RAD) + 1))
+        pts.extend(c + fillet * np.column_stack([np.cos(sweep), np.sin(sweep)]))
+    pts.append((verts[0] + verts[1]) / 2)
+    return np.array(pts)
 
 
 def _sharp_polygon_args(

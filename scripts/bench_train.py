@@ -6,7 +6,9 @@ Usage: ``python scripts/bench_train.py [DATA_DIR] [--axis x] [--epochs N] [--max
 DATA_DIR holds MCAP runs (``precomp collect``); without it a small data set is collected
 into a temporary folder first (needs ``precomp.collect``). The issue's target: one axis to
 an error std of at most 5 µm in at most 15 min on the development machine's 2 CPU cores.
-The last lines are ``train_s: T``, ``samples_per_s: S`` and ``val_std_um: E``.
+The last lines are ``train_s: T``, ``samples_per_s: S``, ``val_std_um: E`` and, per a_max of
+``precomp/ident/validate.toml``, ``geometries_amax_A_std_um: E`` (the error std on the baselines of the
+five test parts at the paper's times, run on the model's machine; ``--no-geometries`` skips them).
 """
 
 from __future__ import annotations
@@ -47,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--minutes", type=float, default=10.0, help="minutes of data to collect without DATA_DIR")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save", type=Path, help="also write the trained model here (.pt)")
+    p.add_argument("--hard-weight-max", type=float, default=defaults["hard_weight_max"])
+    p.add_argument("--no-geometries", action="store_true", help="skip the test parts' baselines")
     args = p.parse_args(argv)
 
     with tempfile.TemporaryDirectory(prefix="bench_train_") as tmp:
@@ -69,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
             max_time_s=args.max_time_s,
             normalisation=args.normalisation,
             lag=args.lag,
+            hard_weight_max=args.hard_weight_max,
         ).fit(runs, args.axis)
         if args.save:
             model.save(args.save)
@@ -79,7 +84,25 @@ def main(argv: list[str] | None = None) -> int:
     print(f"train_s: {meta['train_time_s']:.1f}")
     print(f"samples_per_s: {throughput:.0f}")
     print(f"val_std_um: {val['std_um']:.3f}")
+    if not args.no_geometries:
+        for key, std in _geometry_errors(model, runs[0]).items():
+            print(f"geometries_amax_{key}_std_um: {std:.3f}")
     return 0
+
+
+def _geometry_errors(model: object, run: object) -> dict[str, float]:
+    """Error std (µm) of one axis's model on the test parts' baselines, pooled per a_max."""
+    import numpy as np
+
+    from precomp.ident.validate import baseline_runs
+    from precomp.machine import load_machine
+
+    machine = load_machine(run.meta.get("preset") or run.meta.get("machine") or "xy_linear_motor")
+    j = list(machine.axes).index(model.meta["axis"])
+    errors: dict[str, list] = {}
+    for _, key, seen, base in baseline_runs(machine, progress=False):
+        errors.setdefault(key, []).append(model.predict(seen[:, j]) - base.measured[:, j])
+    return {key: float(np.concatenate(e).std() * 1e6) for key, e in errors.items()}
 
 
 if __name__ == "__main__":

@@ -141,8 +141,15 @@ def test_small_ann_learns_the_stand_in_machine(trained: ann.AxisModel, runs: lis
     rms_naive, rms = np.sqrt(np.mean(naive**2)), np.sqrt(np.mean(err**2))
     assert rms < 0.25 * rms_naive
     assert trained.validation_["rms_um"] == pytest.approx(rms * 1e6, rel=1e-9)
+    # the MLP learns what the fixed linear FIR part (normalisation "linear") misses: friction and cogging
+    wts = trained.numpy_weights()
+    fir = []
+    for r in val:
+        w = ann.windows(r.reference.r[:, 0], 40, 1)
+        fir.append((w - w[:, -1:]) @ wts["lin_w"] + wts["lin_b"] + w[:, -1] - r.measured[:, 0])
+    assert rms < 0.8 * np.sqrt(np.mean(np.concatenate(fir) ** 2))
     first, last = trained.history_[0]["val_rms_um"], min(h["val_rms_um"] for h in trained.history_)
-    assert last < 0.5 * first
+    assert last < 0.8 * first
 
 
 def test_same_seed_gives_bit_identical_weights(runs: list[Run]):
@@ -154,12 +161,39 @@ def test_same_seed_gives_bit_identical_weights(runs: list[Run]):
     assert not all(torch.equal(a[k], c[k]) for k in a)
 
 
+def test_axes_trained_in_parallel_processes_equal_sequential_ones(runs: list[Run]):
+    cfg = dict(epochs=1, seed=3, **NET)
+    seq = ann.train_models(runs[:4], progress=False, **cfg)
+    par = ann.train_models(runs[:4], progress=False, workers=2, **cfg)
+    assert set(seq) == set(par) == {"x", "y"}
+    for axis in seq:
+        a, b = seq[axis].net_.state_dict(), par[axis].net_.state_dict()
+        assert all(torch.equal(a[k], b[k]) for k in a)
+        assert par[axis].validation_ == seq[axis].validation_ and par[axis].meta["axis"] == axis
+
+
 def test_absolute_normalisation_also_trains(runs: list[Run]):
     m = ann.AxisModel(epochs=2, seed=0, normalisation="absolute", **SMALL).fit(runs[:4], "x")
     assert m.net_.relative is False
     assert np.isfinite(m.validation_["std_um"])
     with pytest.raises(PrecompError, match="normalisation"):
         ann.AxisModel(normalisation="log")
+
+
+def test_linear_normalisation_holds_the_least_squares_fir(runs: list[Run]):
+    m = ann.AxisModel(epochs=1, seed=0, normalisation="linear", **SMALL).fit(runs[:4], "x")
+    train = [r for r in runs[:4] if r.meta["name"] in set(m.meta["train_runs"])]
+    w = np.concatenate([ann.windows(r.reference.r[:, 0], 40, 1) for r in train])
+    y = np.concatenate([r.measured[:, 0] for r in train]) - w[:, -1]
+    x = np.column_stack([w - w[:, -1:], np.ones(len(w))])
+    coef = np.linalg.lstsq(x, y, rcond=None)[0]
+    fir = x @ np.append(m.net_.lin_w.numpy(), float(m.net_.lin_b))
+    # the windows of smooth references are nearly collinear, so compare fits, not coefficients
+    rms_fir, rms_lstsq = np.sqrt(np.mean((fir - y) ** 2)), np.sqrt(np.mean((x @ coef - y) ** 2))
+    assert rms_lstsq * (1 - 1e-9) <= rms_fir <= 1.01 * rms_lstsq
+    assert rms_fir < 0.3 * np.sqrt(np.mean(y**2))  # the FIR part alone beats the naive predictor by far
+    rel = ann.AxisModel(epochs=1, seed=0, normalisation="relative", **SMALL).fit(runs[:4], "x")
+    assert not hasattr(rel.net_, "lin_w") and "lin_w" not in rel.net_.state_dict()
 
 
 # --------------------------------------------------------------------------- files
@@ -176,10 +210,13 @@ def test_save_load_gives_bit_identical_predictions(trained: ann.AxisModel, runs:
     assert [p.name for p in tmp_path.iterdir()] == ["ann_x.pt"]  # no temporary left behind
 
 
-def test_numpy_weights_reproduce_the_torch_model(trained: ann.AxisModel):
+def test_numpy_weights_reproduce_the_torch_model(trained: ann.AxisModel, runs: list[Run]):
     w = trained.windows(_reference(300, 5))
     got = ann.numpy_forward(trained.numpy_weights(), w)
     np.testing.assert_allclose(got, trained.predict_windows(w), rtol=0, atol=1e-12)
+    for norm in ("relative", "absolute"):
+        m = ann.AxisModel(epochs=1, seed=0, normalisation=norm, **SMALL).fit(runs[:3], "x")
+        np.testing.assert_allclose(ann.numpy_forward(m.numpy_weights(), w), m.predict_windows(w), rtol=0, atol=1e-12)
 
 
 def test_load_refuses_foreign_files(tmp_path):
@@ -270,7 +307,7 @@ def test_cli_train_writes_models_and_metadata(tmp_path, capsys):
     assert sorted(p.name for p in out.iterdir()) == ["ann_x.pt", "ann_y.pt", "metadata.json"]
     md = read_metadata(out / "metadata.json")
     assert md["preset_hash"] == meta["preset_hash"] and md["history"] == 200 and md["rate_hz"] == 400.0
-    assert md["normalisation"] == "relative" and len(md["dataset_hash"]) == 64
+    assert md["normalisation"] == "linear" and len(md["dataset_hash"]) == 64
     assert set(md["axes"]) == {"x", "y"} and md["axes"]["y"]["validation"]["std_um"] > 0
     text = capsys.readouterr().out
     assert "x: ann_x.pt" in text and "validation error" in text
@@ -278,19 +315,40 @@ def test_cli_train_writes_models_and_metadata(tmp_path, capsys):
     assert model.meta["dataset_hash"] == md["dataset_hash"]
 
 
-def test_cli_generations_need_the_optimizer(tmp_path, capsys):
-    from precomp.cli import main
+def test_generation_data_are_optimized_contours_run_on_the_machine(tmp_path):
+    """--generations: parts optimised with the shipped models, run, logged; deterministic and resumable."""
+    pytest.importorskip("casadi")
+    from precomp.ident.io import default_models_dir
+    from precomp.logs import read_run
+    from precomp.machine import load_machine
+    from precomp.trajectory import check_limits
 
-    try:
-        ann.require_optimizer()
-    except PrecompError:
-        pass
-    else:
-        pytest.skip("precomp.optimize is available: the generations run for real")
-    status = main(["train", str(tmp_path), "-o", str(tmp_path / "m"), "--generations", "2"])
-    assert status == 2
-    assert "needs precomp.optimize (not available yet)" in capsys.readouterr().err
-    assert not (tmp_path / "m").exists()
+    machine = load_machine("xy_linear_motor")
+    cfg = {"contours": 1, "contour_radius_m": [0.004, 0.005], "amax_m_s2": [2.0, 3.0], "tol_um": 20.0}
+    files = ann.optimize_and_collect(default_models_dir(), tmp_path, machine, 1, seed=5, progress=False, config=cfg)
+    assert [f.name for f in files] == ["gen1_00000.mcap"]
+    run = read_run(files[0])
+    assert run.meta["generation"] == 1 and run.meta["excitation"] == "optimized_contour"
+    assert check_limits(run.reference, machine.limits) == []
+    assert 2.0 <= run.meta["a_max_m_s2"] <= 3.0
+    mtime = files[0].stat().st_mtime_ns
+    again = ann.optimize_and_collect(default_models_dir(), tmp_path, machine, 1, seed=5, progress=False, config=cfg)
+    assert again == files and files[0].stat().st_mtime_ns == mtime  # kept, not redone
+
+
+def test_generation_contours_are_seeded_closed_and_in_the_workspace():
+    from precomp.machine import load_machine
+
+    limits = load_machine("xy_linear_motor").limits
+    cfg = {"contours": 5, "contour_radius_m": [0.01, 0.05], "amax_m_s2": [0.3, 4.0]}
+    a = ann.generation_contours(np.random.default_rng(1), limits, cfg)
+    b = ann.generation_contours(np.random.default_rng(1), limits, cfg)
+    assert len(a) == 5
+    for (ca, aa), (cb, ab) in zip(a, b, strict=True):
+        np.testing.assert_array_equal(ca.points, cb.points)
+        assert aa == ab and 0.3 <= aa <= 4.0
+        assert ca.signed_area > 0
+        assert np.all(ca.points >= limits.position_m[:, 0]) and np.all(ca.points <= limits.position_m[:, 1])
 
 
 def test_validate_models_reports_table_2a(tmp_path):

@@ -19,7 +19,7 @@ import pytest
 from precomp.collect import collect, make_plan
 from precomp.errors import PrecompError
 from precomp.excite import default_limits, load_config, random_trajectory, shapes
-from precomp.logs import Run, read_run
+from precomp.logs import Run, read_run, setpoints
 from precomp.machine.base import Machine
 from precomp.machine.presets import DEFAULT_PRESET, load_preset
 from precomp.trajectory import Limits, Trajectory, check_limits, derivatives
@@ -66,8 +66,10 @@ def small_config() -> dict[str, Any]:
 def test_excitation_is_within_limits_and_workspace_margin(make: Any) -> None:
     limits = default_limits()
     margin = load_config()["workspace_margin_m"]
+    smooth = copy.deepcopy(load_config())  # the sharp shapes may exceed a_max: see the next tests
+    smooth["shapes"]["sharp_fraction"] = 0.0
     for seed in range(4):
-        traj = make(np.random.default_rng(seed), 8.0)
+        traj = make(np.random.default_rng(seed), 8.0, config=smooth)
         assert check_limits(traj, limits) == []
         assert traj.rate_hz == 400.0 and traj.axes == ("x", "y")
         assert np.all(traj.r >= limits.position_m[:, 0] + margin - 1e-12)
@@ -88,14 +90,18 @@ def test_excitation_respects_tighter_limits() -> None:
         assert np.abs(acc).max() <= 2.0 and np.abs(vel).max() <= 0.2
 
 
-def test_only_sharp_polygons_exceed_the_acceleration_limit() -> None:
-    """Sharp constant-speed polygons (baseline-like) may make the limiter act; nothing else does, velocity never."""
+def test_only_sharp_shapes_exceed_the_acceleration_limit() -> None:
+    """Constant-speed shapes (baseline-like) may make the limiter act; nothing else does, velocity never."""
+    margin = load_config()["workspace_margin_m"]
+    limits = default_limits()
     for seed in range(4):
         traj = shapes(np.random.default_rng(seed), 15.0)
-        kinds = [v.kind for v in check_limits(traj, default_limits())]
+        kinds = [v.kind for v in check_limits(traj, limits)]
         assert "position" not in kinds and "velocity" not in kinds
+        assert np.all(traj.r >= limits.position_m[:, 0] + margin - 1e-12)
+        assert np.all(traj.r <= limits.position_m[:, 1] - margin + 1e-12)
         if kinds:
-            assert any(d["kind"] == "sharp_polygon" for d in traj.meta["shapes"])
+            assert any(d["kind"] in ("sharp_polygon", "sharp_contour") for d in traj.meta["shapes"])
 
 
 def test_excitation_is_deterministic_for_a_seed() -> None:
@@ -119,7 +125,7 @@ def test_excitation_is_varied() -> None:
     kinds = set()
     for seed in range(4):
         kinds |= {s["kind"] for s in shapes(np.random.default_rng(seed), 15.0).meta["shapes"]}
-    assert kinds == {"circle", "polygon", "spiral", "sharp_polygon"}
+    assert kinds == {"circle", "polygon", "spiral", "sharp_polygon", "sharp_contour"}
 
 
 # --------------------------------------------------------------------------- plan and collect
@@ -223,7 +229,7 @@ def test_parallel_collect_matches_serial(tmp_path: Path) -> None:
 
 
 def test_cli_collect_on_the_simulated_stage(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """One short run on the real default machine: the excitation never makes its limiter act."""
+    """One short run on the real default machine: its limiter acts only if the excitation exceeds a limit."""
     from precomp.cli import main
 
     pytest.importorskip("precomp.machine.simulated_stage")
@@ -231,6 +237,8 @@ def test_cli_collect_on_the_simulated_stage(tmp_path: Path, capsys: pytest.Captu
     out = json.loads(capsys.readouterr().out)
     assert out["runs"] == 1
     run = read_run(tmp_path / "ds" / "run_00000.mcap")
-    assert run.meta["machine"] == DEFAULT_PRESET and run.meta["limiter_active"] is False
-    assert not run.limiter.any()
-    assert np.abs(run.measured - run.reference.r).max() < 5e-3  # it followed the reference
+    assert run.meta["machine"] == DEFAULT_PRESET
+    violations = check_limits(run.reference, default_limits())
+    assert run.meta["limiter_active"] is bool(run.limiter.any()) is bool(violations)
+    assert {v.kind for v in violations} <= {"acceleration"}
+    assert np.abs(run.measured - setpoints(run)).max() < 5e-3  # it followed the (limited) reference

@@ -395,7 +395,7 @@ def test_make_geometries_is_deterministic_and_up_to_date() -> None:
     spec.loader.exec_module(module)
     first, second = module.build(), module.build()
     assert first == second
-    assert sorted(first) == sorted(f"{n}.svg" for n in PAPER_PARTS)
+    assert sorted(first) == sorted(f"{n}.svg" for n in (*PAPER_PARTS, "letter_y"))  # letter_y: the held-out part
     for name, text in first.items():
         assert (REPO / "geometries" / name).read_text(encoding="utf-8") == text, f"{name} is out of date"
         assert re.search(r" [QC][-\d.]", text), f"{name} lost its Bézier segments"

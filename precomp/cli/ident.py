@@ -148,6 +148,7 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-time-s", type=float, default=None, help="training budget per axis, s (0 = none)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads while training (0 = torch's)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default: CUDA if present")
+    p.add_argument("--workers", type=int, default=1, help="train the axes in this many parallel processes (default 1)")
     p.add_argument(
         "--generations",
         type=int,
@@ -155,6 +156,13 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
         help="training -> optimization -> retraining cycles (the paper's 3.3.2; > 1 needs precomp.optimize)",
     )
     p.add_argument("--preset", default=None, help="machine preset for the generations' runs (default: the data's)")
+    p.add_argument(
+        "--initial-models",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="models already trained on DATA that stand for generation 1 (with --generations >= 2)",
+    )
     p.add_argument("--json", action="store_true", help="print the metadata as one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_train)
@@ -178,6 +186,7 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
 
 def cmd_train(args: argparse.Namespace) -> int:
     """``precomp train DATA... -o models/``."""
+    from precomp.errors import PrecompError
     from precomp.ident.ann import train
 
     options: dict[str, Any] = {"device": args.device}
@@ -185,6 +194,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         if getattr(args, key) is not None:
             options[key] = getattr(args, key)
     axes = [a.strip() for a in args.axes.split(",") if a.strip()] if args.axes else None
+    if args.workers < 1:
+        raise PrecompError(f"--workers must be at least 1, got {args.workers}")
     meta = train(
         args.data,
         args.output,
@@ -192,6 +203,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         generations=args.generations,
         preset=args.preset,
         progress=not args.no_progress,
+        workers=args.workers,
+        initial_models=args.initial_models,
         **options,
     )
     if args.json:

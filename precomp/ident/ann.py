@@ -14,8 +14,11 @@ has an output, including ``i = 0``.
 
 Normalisation (``"relative"``, the default, position invariant): the network sees
 ``(window - window[-1] - in_offset) / in_scale`` (per input) and predicts
-``(gamma_i - window[-1] - out_offset) / out_scale``; ``"absolute"`` standardises the plain
-positions instead. The normalisation lives inside the torch module, so :meth:`AxisModel.predict`
+``(gamma_i - window[-1] - out_offset) / out_scale``; ``"linear"`` is relative too and
+subtracts, besides, a least-squares linear prediction ``lin_w · (window - window[-1]) + lin_b``
+fitted to the training windows before training, so the MLP learns only what a linear FIR model
+of the window cannot (the nonlinear part); ``"absolute"`` standardises the plain positions instead.
+The normalisation lives inside the torch module, so :meth:`AxisModel.predict`
 and :meth:`AxisModel.jacobian` are in metres and include it.
 
 torch is imported only inside functions: ``import precomp.ident.ann`` stays cheap.
@@ -38,6 +41,7 @@ import numpy as np
 
 from precomp._files import atomic_write
 from precomp.errors import PrecompError
+from precomp.logs import setpoints
 
 if TYPE_CHECKING:
     from precomp.logs import Run
@@ -45,7 +49,7 @@ if TYPE_CHECKING:
 CONFIG_PATH = Path(__file__).with_name("ann.toml")
 FILE_FORMAT = "precomp.ann"
 FILE_VERSION = 1
-NORMALISATIONS = ("relative", "absolute")
+NORMALISATIONS = ("relative", "linear", "absolute")
 
 
 def load_defaults(path: str | os.PathLike = CONFIG_PATH) -> dict[str, Any]:
@@ -72,7 +76,7 @@ def _net_class() -> Any:
     class _AxisNet(nn.Module):
         """MLP with the normalisation as buffers: forward maps windows (B × h, m) to outputs (B, m)."""
 
-        def __init__(self, history: int, hidden: Sequence[int], slope: float, relative: bool) -> None:
+        def __init__(self, history: int, hidden: Sequence[int], slope: float, relative: bool, linear: bool) -> None:
             super().__init__()
             layers: list[nn.Module] = []
             n_in = history
@@ -86,6 +90,10 @@ def _net_class() -> Any:
             self.register_buffer("in_scale", torch.ones(history))
             self.register_buffer("out_offset", torch.zeros(()))
             self.register_buffer("out_scale", torch.ones(()))
+            self.linear = linear
+            if linear:  # only then, so that files of the other normalisations keep their state_dict keys
+                self.register_buffer("lin_w", torch.zeros(history))
+                self.register_buffer("lin_b", torch.zeros(()))
 
         def normalise_inputs(self, windows: torch.Tensor) -> torch.Tensor:
             """Network inputs from windows in m."""
@@ -93,8 +101,15 @@ def _net_class() -> Any:
                 windows = windows - windows[:, -1:]
             return (windows - self.in_offset) / self.in_scale
 
+        def linear_part(self, windows: torch.Tensor) -> torch.Tensor:
+            """The fixed least-squares FIR prediction relative to the newest sample (0 unless linear)."""
+            if not self.linear:
+                return torch.zeros((), dtype=windows.dtype, device=windows.device)
+            return (windows - windows[:, -1:]) @ self.lin_w + self.lin_b
+
         def forward(self, windows: torch.Tensor) -> torch.Tensor:
             y = self.mlp(self.normalise_inputs(windows))[:, 0] * self.out_scale + self.out_offset
+            y = y + self.linear_part(windows)
             return y + windows[:, -1] if self.relative else y
 
     _NET_CLASS = _AxisNet
@@ -106,12 +121,14 @@ def AxisNet(  # noqa: N802 - a factory standing in for the lazily built class
     hidden: Sequence[int] = (200, 200, 100, 100, 50, 25, 12, 6),
     slope: float = 0.01,
     relative: bool = True,
+    linear: bool = False,
 ) -> Any:
     """The paper's per-axis MLP (Fig. 4): ``history`` inputs, LeakyReLU hidden layers, one output.
 
-    Returns a ``torch.nn.Module``; with the defaults it has 117 322 weights.
+    Returns a ``torch.nn.Module``; with the defaults it has 117 322 weights (``linear`` adds a fixed
+    FIR predictor as buffers, not trained weights).
     """
-    return _net_class()(history, tuple(int(n) for n in hidden), slope, relative)
+    return _net_class()(history, tuple(int(n) for n in hidden), slope, relative, linear)
 
 
 def n_weights(net: Any) -> int:
@@ -131,42 +148,6 @@ def axis_index(axis: str | int, axes: Sequence[str]) -> int:
     if axis not in axes:
         raise PrecompError(f"axis {axis!r} not in the data (axes: {', '.join(axes)})")
     return list(axes).index(axis)
-
-
-_LIMITER_MACHINES: dict[str, Any] = {}
-
-
-def setpoints(run: Run) -> np.ndarray:
-    """What the closed loop received (N × axes, m): the reference after the machine's setpoint limiter.
-
-    Where the limiter never acted (``run.limiter`` all False) this is the reference itself. Otherwise the
-    machine is rebuilt from the preset recorded in ``run.meta["preset"]`` and its ``limit`` applied (the
-    limiter is deterministic); a run without a recorded preset keeps its reference, with a warning.
-    The measured position responds to these setpoints, not to the unlimited reference: models trained
-    on the unlimited reference must learn the limiter's state too (measured: 59 / 53 µm validation std
-    instead of 11 / 8 µm with sharp, limiter-active data).
-    """
-    r = run.reference.r
-    if run.limiter is None or not np.any(run.limiter):
-        return r
-    preset = run.meta.get("preset")
-    if not isinstance(preset, dict):
-        print(
-            "warning: the setpoint limiter acted in a run without a recorded machine preset; "
-            "training on its unlimited reference",
-            file=sys.stderr,
-        )
-        return r
-    from precomp.machine import load_machine
-    from precomp.machine.presets import preset_hash
-
-    key = preset_hash(preset)
-    if key not in _LIMITER_MACHINES:
-        _LIMITER_MACHINES[key] = load_machine(preset)
-    machine = _LIMITER_MACHINES[key]
-    if not hasattr(machine, "limit"):
-        return r
-    return machine.limit(run.reference)[0]
 
 
 def axis_series(
@@ -276,6 +257,7 @@ class AxisModel:
         threads: int | None = None,
         max_time_s: float | None = None,
         stats_samples: int | None = None,
+        hard_weight_max: float | None = None,
         limited_setpoints: bool | None = None,
         progress: bool = True,
     ) -> None:
@@ -298,6 +280,7 @@ class AxisModel:
             "threads": threads,
             "max_time_s": max_time_s,
             "stats_samples": stats_samples,
+            "hard_weight_max": hard_weight_max,
         }
         cfg = {k: (d[k] if v is None else v) for k, v in given.items()}
         self.hidden = tuple(int(n) for n in cfg["hidden"])
@@ -317,6 +300,7 @@ class AxisModel:
         self.threads = int(cfg["threads"])
         self.max_time_s = float(cfg["max_time_s"])
         self.stats_samples = int(cfg["stats_samples"])
+        self.hard_weight_max = float(cfg["hard_weight_max"])
         self.limited_setpoints = bool(
             d.get("limited_setpoints", True) if limited_setpoints is None else limited_setpoints
         )
@@ -352,6 +336,7 @@ class AxisModel:
             "val_fraction": self.val_fraction,
             "seed": self.seed,
             "stats_samples": self.stats_samples,
+            "hard_weight_max": self.hard_weight_max,
         }
 
     def _torch_device(self) -> str:
@@ -366,7 +351,13 @@ class AxisModel:
         return self.device
 
     def _new_net(self) -> Any:
-        return AxisNet(self.history, self.hidden, self.leaky_slope, self.normalisation == "relative")
+        return AxisNet(
+            self.history,
+            self.hidden,
+            self.leaky_slope,
+            relative=self.normalisation in ("relative", "linear"),
+            linear=self.normalisation == "linear",
+        )
 
     # ---- fitting
 
@@ -444,9 +435,14 @@ class AxisModel:
         pick = np.sort(rng.choice(len(train), size=n, replace=False)) if n < len(train) else np.arange(len(train))
         w = train.window_view()[train.starts[pick]]
         y = train.target[pick]
-        if self.normalisation == "relative":
+        if net.relative:
             w = w - w[:, -1:]
             y = y - train.seq[train.starts[pick] + self.history - 1]
+        if net.linear:
+            lin_w, lin_b = _least_squares_fir(train, self.history)
+            net.lin_w.copy_(torch.as_tensor(lin_w))
+            net.lin_b.fill_(lin_b)
+            y = y - (w @ lin_w + lin_b)
         in_offset, in_scale = w.mean(axis=0), w.std(axis=0)
         in_scale = np.maximum(in_scale, max(float(in_scale.max()) * 1e-3, 1e-9))
         out_offset, out_scale = float(y.mean()), max(float(y.std()), 1e-9)
@@ -459,6 +455,8 @@ class AxisModel:
         y = s.target
         if net.relative:
             y = y - s.seq[s.starts + self.history - 1]
+        if net.linear:
+            y = y - _fir_predict(s, net.lin_w.cpu().numpy().astype(float), float(net.lin_b))
         return ((y - float(net.out_offset)) / float(net.out_scale)).astype(np.float32)
 
     def _train(self, net: Any, train: _Samples, val: _Samples, device: str) -> dict[str, Any]:
@@ -492,6 +490,12 @@ class AxisModel:
             p = min(1.0, p)
             return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * p))
 
+        draw_weights = None
+        if self.hard_weight_max > 1:
+            mag = np.abs(self._normalised_target(net, train)).astype(float)
+            w = np.clip(mag / max(float(np.median(mag)), 1e-12), 1.0, self.hard_weight_max)
+            draw_weights = torch.as_tensor(w, dtype=torch.float64)
+
         t0 = time.perf_counter()
         opt = torch.optim.Adam(net.parameters(), lr=self.lr)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
@@ -503,7 +507,10 @@ class AxisModel:
         bar = tqdm(range(self.epochs), desc="train", unit="epoch", file=sys.stderr, disable=not self.progress)
         for epoch in bar:
             net.train()
-            perm = torch.randperm(n, generator=gen).to(device)
+            if draw_weights is None:
+                perm = torch.randperm(n, generator=gen).to(device)
+            else:  # hard examples more often: with replacement, in proportion to the weights
+                perm = torch.multinomial(draw_weights, n, replacement=True, generator=gen).to(device)
             acc = torch.zeros((), device=device)
             for b in range(steps_per_epoch):
                 idx = perm[b * bs : (b + 1) * bs]
@@ -608,7 +615,8 @@ class AxisModel:
     def numpy_weights(self) -> dict[str, Any]:
         """The network as float64 NumPy arrays, for evaluation without torch (see :func:`numpy_forward`).
 
-        ``layers``: [(W (n_out × n_in), b (n_out,)), ...]; ``slope``; ``relative``; ``in_offset``/``in_scale``
+        ``layers``: [(W (n_out × n_in), b (n_out,)), ...]; ``slope``; ``relative``; ``lin_w`` (history,) and
+        ``lin_b`` of the linear part (None / 0 unless normalisation "linear"); ``in_offset``/``in_scale``
         (history,), ``out_offset``/``out_scale`` (floats); ``history``; ``lag``.
         """
         net = self._inference_net()
@@ -617,6 +625,8 @@ class AxisModel:
             "layers": [(m.weight.numpy().copy(), m.bias.numpy().copy()) for m in linear],
             "slope": self.leaky_slope,
             "relative": bool(net.relative),
+            "lin_w": net.lin_w.numpy().copy() if net.linear else None,
+            "lin_b": float(net.lin_b) if net.linear else 0.0,
             "in_offset": net.in_offset.numpy().copy(),
             "in_scale": net.in_scale.numpy().copy(),
             "out_offset": float(net.out_offset),
@@ -688,14 +698,50 @@ class AxisModel:
 def numpy_forward(weights: dict[str, Any], windows_m: np.ndarray) -> np.ndarray:
     """Outputs (M,) in m of :meth:`AxisModel.numpy_weights` for windows (M × history, m), in NumPy."""
     w = np.asarray(windows_m, dtype=float)
-    x = (w - w[:, -1:] if weights["relative"] else w) - weights["in_offset"]
-    x = x / weights["in_scale"]
+    rel = w - w[:, -1:] if weights["relative"] else w
+    x = (rel - weights["in_offset"]) / weights["in_scale"]
     *hidden, (w_out, b_out) = weights["layers"]
     for wl, bl in hidden:
         x = x @ wl.T + bl
         x = np.where(x > 0, x, weights["slope"] * x)
     y = (x @ w_out.T + b_out)[:, 0] * weights["out_scale"] + weights["out_offset"]
+    if weights.get("lin_w") is not None:
+        y = y + rel @ weights["lin_w"] + weights["lin_b"]
     return y + w[:, -1] if weights["relative"] else y
+
+
+def _least_squares_fir(s: _Samples, history: int, ridge: float = 1e-9, chunk: int = 65536) -> tuple[np.ndarray, float]:
+    """Least-squares FIR predictor of ``target - newest`` from ``window - newest`` over all windows of ``s``.
+
+    Normal equations accumulated in chunks (memory: one chunk of windows); ``ridge`` is relative to the
+    mean diagonal, enough to keep the 201 × 201 system well posed where inputs are collinear.
+    Returns the weights (history,) and the intercept (m).
+    """
+    view = s.window_view()
+    gram = np.zeros((history + 1, history + 1))
+    rhs = np.zeros(history + 1)
+    for a in range(0, len(s), chunk):
+        st = s.starts[a : a + chunk]
+        w = view[st]
+        x = np.empty((len(st), history + 1))
+        x[:, :history] = w - w[:, -1:]
+        x[:, history] = 1.0
+        y = s.target[a : a + chunk] - w[:, -1]
+        gram += x.T @ x
+        rhs += x.T @ y
+    gram[np.diag_indices_from(gram)] += ridge * np.trace(gram) / len(gram)
+    coef = np.linalg.solve(gram, rhs)
+    return coef[:history], float(coef[history])
+
+
+def _fir_predict(s: _Samples, lin_w: np.ndarray, lin_b: float, chunk: int = 65536) -> np.ndarray:
+    """The FIR part ``lin_w · (window - newest) + lin_b`` (m) for every window of ``s``."""
+    view = s.window_view()
+    out = np.empty(len(s))
+    for a in range(0, len(s), chunk):
+        w = view[s.starts[a : a + chunk]]
+        out[a : a + chunk] = (w - w[:, -1:]) @ lin_w + lin_b
+    return out
 
 
 def band_to_dense(band: np.ndarray, lag: int = 1) -> np.ndarray:
@@ -753,10 +799,35 @@ def read_runs(paths: Sequence[Path], progress: bool = True) -> list[Run]:
     return runs
 
 
+def _fit_axis(runs: Sequence[Run], axis: str, progress: bool, options: dict[str, Any]) -> AxisModel:
+    """One axis's model."""
+    return AxisModel(progress=progress, **options).fit(runs, axis)
+
+
+def _fit_axis_state(runs: Sequence[Run], axis: str, progress: bool, options: dict[str, Any]) -> dict[str, Any]:
+    """A pool worker's task: one axis's model as :meth:`AxisModel.state` (the torch module does not pickle)."""
+    model = _fit_axis(runs, axis, progress, options)
+    return {"state": model.state(), "history": model.history_}
+
+
+def _from_worker(result: dict[str, Any], options: dict[str, Any]) -> AxisModel:
+    model = AxisModel.from_state(result["state"], device=str(options.get("device", "auto")))
+    model.history_ = result["history"]
+    return model
+
+
 def train_models(
-    runs: Sequence[Run], axes: Sequence[str] | None = None, progress: bool = True, **options: Any
+    runs: Sequence[Run],
+    axes: Sequence[str] | None = None,
+    progress: bool = True,
+    workers: int = 1,
+    **options: Any,
 ) -> dict[str, AxisModel]:
-    """One :class:`AxisModel` per axis (default: every axis of the runs), trained with ``options``."""
+    """One :class:`AxisModel` per axis (default: every axis of the runs), trained with ``options``.
+
+    ``workers`` > 1 trains the axes in parallel processes (each with ``options["threads"]`` torch threads,
+    default 1); the models are the same as sequentially (same seeds, same single-threaded arithmetic).
+    """
     if not runs:
         raise PrecompError("no runs to train on")
     names = tuple(runs[0].reference.axes)
@@ -766,14 +837,25 @@ def train_models(
     from precomp.ident.io import machine_of_runs
 
     machine = machine_of_runs(runs)
-    models = {}
-    for axis in axes or names:
+    todo = list(axes or names)
+    for axis in todo:
         axis_index(axis, names)
+    models: dict[str, AxisModel] = {}
+    if workers > 1 and len(todo) > 1:
+        from precomp._workers import worker_pool
+
         if progress:
-            print(f"training the {axis} axis", file=sys.stderr)
-        model = AxisModel(progress=progress, **options).fit(runs, axis)
+            print(f"training the {', '.join(todo)} axes in {min(workers, len(todo))} processes", file=sys.stderr)
+        with worker_pool(min(workers, len(todo))) as pool:
+            futures = {axis: pool.submit(_fit_axis_state, runs, axis, progress, options) for axis in todo}
+            models = {axis: _from_worker(f.result(), options) for axis, f in futures.items()}
+    else:
+        for axis in todo:
+            if progress:
+                print(f"training the {axis} axis", file=sys.stderr)
+            models[axis] = _fit_axis(runs, axis, progress, options)
+    for model in models.values():
         model.meta.update(machine)
-        models[axis] = model
     return models
 
 
@@ -818,43 +900,118 @@ def save_models(
 
 
 def require_optimizer() -> Any:
-    """The optimizer entry point the training generations need (``precomp.optimize.pipeline.optimize_reference``).
-
-    Interface: ``optimize_reference(target: Trajectory, models_dir: Path, machine: Machine) -> Trajectory``,
-    the stage-1 + stage-2 reference for a target trajectory, optimised with the models in ``models_dir``.
-    """
+    """The optimizer entry point the training generations need (``precomp.optimize.pipeline.optimize_contour``)."""
     try:
-        from precomp.optimize.pipeline import optimize_reference
+        from precomp.optimize.pipeline import optimize_contour
     except ImportError:
-        raise PrecompError("--generations > 1 needs precomp.optimize (not available yet)") from None
-    return optimize_reference
+        raise PrecompError("--generations > 1 needs precomp.optimize (not available)") from None
+    return optimize_contour
+
+
+def generation_contours(rng: np.random.Generator, limits: Any, cfg: dict[str, Any]) -> list[tuple[Any, float]]:
+    """The parts of one generation: random part-like contours (``precomp.excite.random_contour``) with an a_max each.
+
+    ``cfg``: ``ann.toml``'s ``[generations]`` table. Returns ``[(Contour, a_max in m/s²), ...]``; the contours are
+    counter-clockwise and lie in the workspace with the excitation's margin.
+    """
+    from precomp import excite
+    from precomp.geometry import Contour
+
+    lo = limits.position_m[:, 0] + excite.load_config()["workspace_margin_m"]
+    hi = limits.position_m[:, 1] - excite.load_config()["workspace_margin_m"]
+    out = []
+    for k in range(int(cfg["contours"])):
+        radius = float(np.exp(rng.uniform(*np.log(cfg["contour_radius_m"]))))
+        centre = np.array([rng.uniform(lo[i] + radius, hi[i] - radius) for i in range(2)])
+        pts = excite.random_contour(rng, centre, radius)[:-1]
+        contour = Contour(pts, name=f"contour_{k}")
+        if contour.signed_area < 0:
+            contour = Contour(pts[::-1], name=f"contour_{k}")
+        out.append((contour, float(np.exp(rng.uniform(*np.log(cfg["amax_m_s2"]))))))
+    return out
 
 
 def optimize_and_collect(
-    models_dir: Path, out_dir: Path, machine: Any, generation: int, seed: int, progress: bool = True
+    models_dir: Path,
+    out_dir: Path,
+    machine: Any,
+    generation: int,
+    seed: int,
+    progress: bool = True,
+    config: dict[str, Any] | None = None,
+    workers: int = 1,
 ) -> list[Path]:
-    """The paper's §3.3.2 exploitation data: regular shapes optimised with the current models, run on the machine.
+    """The paper's §3.3.2 exploitation data: parts optimised with the current models, run on the machine.
 
-    Returns the MCAP files written to ``out_dir`` (one per shape, deterministic for ``seed`` and ``generation``).
+    Each of ``[generations] contours`` random part-like contours is optimised (stage 1 + stage 2) with the
+    models in ``models_dir`` at its own a_max and run once. Returns the MCAP files written to ``out_dir``
+    (deterministic for ``seed`` and ``generation``, whatever ``workers``); files already there are kept (a
+    killed run resumes). A contour the optimizer cannot solve within the machine's limits is skipped with a
+    warning. ``config``: the ``[generations]`` table (default: ``ann.toml``'s). ``workers`` > 1 solves
+    contours in parallel single-threaded processes.
     """
     from tqdm import tqdm
 
-    from precomp import excite
-    from precomp.logs import write_run
-
-    optimize_reference = require_optimizer()
-    cfg = _generation_config()
+    require_optimizer()
+    cfg = config if config is not None else _generation_config()
     rng = np.random.default_rng(np.random.SeedSequence([seed, generation, 0x6E6]))
-    files = []
-    for k in tqdm(range(cfg["shapes"]), desc=f"generation {generation}", file=sys.stderr, disable=not progress):
-        target = excite.shapes(rng, cfg["shape_duration_s"], machine.limits)
-        reference = optimize_reference(target, models_dir=models_dir, machine=machine)
-        run = machine.run(reference, seed=int(rng.integers(2**31)))
-        run.meta = {**run.meta, "generation": generation, "excitation": "optimized_shape"}
-        path = out_dir / f"gen{generation}_{k:05d}.mcap"
-        write_run(run, path)
-        files.append(path)
-    return files
+    parts = generation_contours(rng, machine.limits, cfg)
+    seeds = [int(rng.integers(2**31)) for _ in parts]
+    todo = []
+    for k, (contour, a_max) in enumerate(parts):
+        path = Path(out_dir) / f"gen{generation}_{k:05d}.mcap"
+        if not path.exists():
+            todo.append(
+                (
+                    str(models_dir),
+                    machine.preset,
+                    contour,
+                    a_max,
+                    float(cfg["tol_um"]) * 1e-6,
+                    seeds[k],
+                    generation,
+                    str(path),
+                )
+            )
+    bar = tqdm(total=len(todo), desc=f"generation {generation}", file=sys.stderr, disable=not progress)
+    if workers > 1 and len(todo) > 1:
+        from precomp._workers import worker_pool
+
+        with worker_pool(min(workers, len(todo))) as pool:
+            for message in pool.map(_optimize_and_run, todo):
+                _report(message, bar)
+    else:
+        for task in todo:
+            _report(_optimize_and_run(task), bar)
+    bar.close()
+    return [p for k in range(len(parts)) if (p := Path(out_dir) / f"gen{generation}_{k:05d}.mcap").exists()]
+
+
+def _report(message: str | None, bar: Any) -> None:
+    if message:
+        print(f"warning: {message}", file=sys.stderr)
+    bar.update(1)
+
+
+def _optimize_and_run(task: tuple[Any, ...]) -> str | None:
+    """Optimise one generation contour, run it and write its log; a message if it was skipped (worker task)."""
+    from precomp.logs import write_run
+    from precomp.machine import load_machine
+    from precomp.optimize.pipeline import load_models, optimize_contour
+
+    models_dir, preset, contour, a_max, tol_m, run_seed, generation, path = task
+    machine = load_machine(preset)
+    models = load_models(models_dir, machine)
+    v_max = float(machine.limits.velocity_m_s.min())
+    try:
+        result = optimize_contour(contour, models, machine.limits, a_max, v_max, tol_m)
+    except PrecompError as exc:
+        return f"generation {generation}, {contour.name} skipped: {exc}"
+    run = machine.run(result.reference, seed=run_seed)
+    run.meta = {**run.meta, "generation": generation, "excitation": "optimized_contour", "a_max_m_s2": a_max}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    write_run(run, path)
+    return None
 
 
 def _generation_config() -> dict[str, Any]:
@@ -869,13 +1026,18 @@ def train(
     generations: int = 1,
     preset: str | None = None,
     progress: bool = True,
+    workers: int = 1,
+    initial_models: str | os.PathLike | None = None,
     **options: Any,
 ) -> dict[str, Any]:
     """``precomp train``: per-axis models from MCAP runs (files or folders) into ``out_dir``; returns the metadata.
 
-    With ``generations`` G > 1 (the paper's §3.3.2), generation g's models optimise regular shapes
-    that are run on the machine (``preset``, default: the one recorded in the runs) and added to the
-    data of generation g + 1; the models of the last generation are the result.
+    With ``generations`` G > 1 (the paper's §3.3.2), generation g's models optimise random part-like
+    contours (:func:`optimize_and_collect`, ``workers`` processes) that are run on the machine (``preset``,
+    default: the one recorded in the runs) and added to the data of generation g + 1; the models of the last
+    generation are the result. ``initial_models``: a model folder (with ``lti.json``) that stands for
+    generation 1, already trained on ``data``, so that only the later generations are trained.
+    ``workers`` > 1 also trains the axes in parallel.
     """
     from precomp.ident.io import expand_data_paths, machine_info, machine_of_runs
 
@@ -883,6 +1045,8 @@ def train(
         raise PrecompError(f"--generations must be at least 1, got {generations}")
     if generations > 1:
         require_optimizer()  # before hours of training, not after
+    if initial_models is not None and generations < 2:
+        raise PrecompError("--initial-models needs --generations 2 or more (generation 1 is the given models)")
     paths = expand_data_paths(data, ".mcap")
     out = Path(out_dir)
     meta: dict[str, Any] = {}
@@ -891,12 +1055,17 @@ def train(
         recorded = machine_of_runs(runs)
         if preset is not None and recorded["preset_hash"] not in (None, machine_info(preset)["preset_hash"]):
             raise PrecompError(f"the runs were made on preset {recorded['machine']}, not {preset}")
-        models = train_models(runs, axes, progress, **options)
-        meta = save_models(models, out, paths, generation=gen, generations=generations)
+        if gen == 1 and initial_models is not None:
+            models_dir = Path(initial_models)
+        else:
+            models = train_models(runs, axes, progress, workers, **options)
+            meta = save_models(models, out, paths, generation=gen, generations=generations)
+            models_dir = out
         if gen < generations:
             from precomp.machine import load_machine
 
             machine = load_machine(preset or recorded["machine"])
             seed = int(options.get("seed", load_defaults()["seed"]))
-            paths = paths + optimize_and_collect(out, out / f"generation_{gen}", machine, gen, seed, progress)
+            gen_dir = out / f"generation_{gen}"
+            paths = paths + optimize_and_collect(models_dir, gen_dir, machine, gen, seed, progress, workers=workers)
     return meta

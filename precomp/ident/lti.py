@@ -385,7 +385,7 @@ def _as_2d(a: np.ndarray) -> np.ndarray:
 
 def _pairs_from(data: Any) -> tuple[list[Pair], float | None, tuple[str, ...] | None]:
     """Normalise ``data`` (Runs, (u, y) pairs, or one of either) into (u, y) arrays, the rate and axes."""
-    from precomp.logs import Run
+    from precomp.logs import Run, setpoints
 
     if isinstance(data, Run) or (isinstance(data, tuple) and len(data) == 2 and isinstance(data[0], np.ndarray)):
         data = [data]
@@ -394,7 +394,8 @@ def _pairs_from(data: Any) -> tuple[list[Pair], float | None, tuple[str, ...] | 
     axes: tuple[str, ...] | None = None
     for i, item in enumerate(data):
         if isinstance(item, Run):
-            u, y = item.reference.r, item.measured
+            # what the closed loop followed: the setpoints after the machine's limiter
+            u, y = setpoints(item), item.measured
             r_hz, ax = float(item.reference.rate_hz), tuple(item.reference.axes)
             if rate is not None and not math.isclose(r_hz, rate, rel_tol=1e-9):
                 raise PrecompError(f"run {i}: sampled at {r_hz:g} Hz, the others at {rate:g} Hz")

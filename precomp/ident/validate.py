@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 import tomllib
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -89,13 +89,13 @@ def validation_split(
     return _table(errors, models.axes)
 
 
-def geometry_baselines(
-    models: Models, machine: Any, config: dict[str, Any] | None = None, progress: bool = True
-) -> dict[str, Any]:
-    """(b): both models on the baselines of the test parts at the paper's times, run on ``machine``.
+def baseline_runs(
+    machine: Any, config: dict[str, Any] | None = None, progress: bool = True
+) -> Iterator[tuple[str, str, np.ndarray, Any]]:
+    """(b)'s cells: ``(part, a_max key, setpoints N × axes (m), Run)`` for each test part and a_max of the config.
 
-    Returns ``{"by_amax": {"1": table, "3": table}, "parts": {name: {"1": table, ...}}}`` where a table
-    is ``{model: {axis: {"mean_um", "std_um"}}}``; "by_amax" pools the five parts.
+    Each part's baseline at the paper's time runs on ``machine`` with a fixed seed per cell; the setpoints are
+    what the closed loop saw (after the machine's limiter, with ``use_limited_setpoints``), the models' input.
     """
     from tqdm import tqdm
 
@@ -105,8 +105,6 @@ def geometry_baselines(
     cfg = (config or load_config())["geometries"]
     amaxes = [float(a) for a in cfg["amax_m_s2"]]
     parts = [k for k, v in cfg.items() if isinstance(v, list) and k != "amax_m_s2"]
-    pooled: dict[str, dict[str, list[np.ndarray]]] = {}
-    per_part: dict[str, Any] = {}
     cells = [(k, name, j) for k, name in enumerate(parts) for j in range(len(amaxes))]
     for k, name, j in tqdm(cells, desc="geometries", file=sys.stderr, disable=not progress):
         path = bundled_geometry(name)
@@ -115,7 +113,20 @@ def geometry_baselines(
         ref = baseline(load_part(path, limits=machine.limits).outer, float(cfg[name][j]))
         run = machine.run(ref, seed=int(cfg["seed"]) + 10 * k + j)
         seen = machine.limit(ref)[0] if cfg.get("use_limited_setpoints", True) and hasattr(machine, "limit") else ref.r
-        key = f"{amaxes[j]:g}"
+        yield name, f"{amaxes[j]:g}", seen, run
+
+
+def geometry_baselines(
+    models: Models, machine: Any, config: dict[str, Any] | None = None, progress: bool = True
+) -> dict[str, Any]:
+    """(b): both models on the baselines of the test parts at the paper's times, run on ``machine``.
+
+    Returns ``{"by_amax": {"1": table, "3": table}, "parts": {name: {"1": table, ...}}}`` where a table
+    is ``{model: {axis: {"mean_um", "std_um"}}}``; "by_amax" pools the five parts.
+    """
+    pooled: dict[str, dict[str, list[np.ndarray]]] = {}
+    per_part: dict[str, Any] = {}
+    for name, key, seen, run in baseline_runs(machine, config, progress):
         errors = {model: pred - run.measured for model, pred in models.predict(seen).items()}
         per_part.setdefault(name, {})[key] = _table({m: [e] for m, e in errors.items()}, models.axes)
         for model, e in errors.items():
