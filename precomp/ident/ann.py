@@ -467,7 +467,8 @@ class AxisModel:
         seq = torch.as_tensor(train.seq, dtype=torch.float32, device=device)
         view = seq.unfold(0, self.history, 1)  # a view: no copy of history x the data
         starts = torch.as_tensor(train.starts, device=device)
-        target = torch.as_tensor(self._normalised_target(net, train), device=device)
+        train_target = self._normalised_target(net, train)
+        target = torch.as_tensor(train_target, device=device)
         v_seq = torch.as_tensor(val.seq, dtype=torch.float32, device=device)
         v_view = v_seq.unfold(0, self.history, 1)
         v_starts = torch.as_tensor(val.starts, device=device)
@@ -492,7 +493,7 @@ class AxisModel:
 
         draw_weights = None
         if self.hard_weight_max > 1:
-            mag = np.abs(self._normalised_target(net, train)).astype(float)
+            mag = np.abs(train_target).astype(float)
             w = np.clip(mag / max(float(np.median(mag)), 1e-12), 1.0, self.hard_weight_max)
             draw_weights = torch.as_tensor(w, dtype=torch.float64)
 
@@ -917,8 +918,8 @@ def generation_contours(rng: np.random.Generator, limits: Any, cfg: dict[str, An
     from precomp import excite
     from precomp.geometry import Contour
 
-    lo = limits.position_m[:, 0] + excite.load_config()["workspace_margin_m"]
-    hi = limits.position_m[:, 1] - excite.load_config()["workspace_margin_m"]
+    margin = excite.load_config()["workspace_margin_m"]
+    lo, hi = limits.position_m[:, 0] + margin, limits.position_m[:, 1] - margin
     out = []
     for k in range(int(cfg["contours"])):
         radius = float(np.exp(rng.uniform(*np.log(cfg["contour_radius_m"]))))
@@ -993,6 +994,9 @@ def _report(message: str | None, bar: Any) -> None:
     bar.update(1)
 
 
+_GENERATION_MODELS: dict[tuple[str, str], Any] = {}
+
+
 def _optimize_and_run(task: tuple[Any, ...]) -> str | None:
     """Optimise one generation contour, run it and write its log; a message if it was skipped (worker task)."""
     from precomp.logs import write_run
@@ -1001,7 +1005,10 @@ def _optimize_and_run(task: tuple[Any, ...]) -> str | None:
 
     models_dir, preset, contour, a_max, tol_m, run_seed, generation, path = task
     machine = load_machine(preset)
-    models = load_models(models_dir, machine)
+    key = (str(models_dir), machine.preset_hash)
+    if key not in _GENERATION_MODELS:  # once per process, not per contour
+        _GENERATION_MODELS[key] = load_models(models_dir, machine)
+    models = _GENERATION_MODELS[key]
     v_max = float(machine.limits.velocity_m_s.min())
     try:
         result = optimize_contour(contour, models, machine.limits, a_max, v_max, tol_m)

@@ -71,10 +71,11 @@ def validation_split(
     """(a): both models on the runs the ANN held out for validation (found by file name in ``data``).
 
     With ``use_limited_setpoints`` the models see each run's setpoints after the machine's limiter
-    (:func:`precomp.ident.ann.setpoints`), as the ANN was trained; runs where the limiter never acted are unchanged.
+    (:func:`precomp.logs.setpoints`), as the ANN was trained; runs where the limiter never acted are unchanged.
     """
-    from precomp.ident.ann import read_runs, setpoints
+    from precomp.ident.ann import read_runs
     from precomp.ident.io import expand_data_paths
+    from precomp.logs import setpoints
 
     limited = bool((config or load_config())["geometries"].get("use_limited_setpoints", True))
 
