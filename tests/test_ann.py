@@ -214,9 +214,20 @@ def test_numpy_weights_reproduce_the_torch_model(trained: ann.AxisModel, runs: l
     w = trained.windows(_reference(300, 5))
     got = ann.numpy_forward(trained.numpy_weights(), w)
     np.testing.assert_allclose(got, trained.predict_windows(w), rtol=0, atol=1e-12)
-    for norm in ("relative", "absolute"):
+    for norm in ("relative", "absolute", "linear_position"):
         m = ann.AxisModel(epochs=1, seed=0, normalisation=norm, **SMALL).fit(runs[:3], "x")
         np.testing.assert_allclose(ann.numpy_forward(m.numpy_weights(), w), m.predict_windows(w), rtol=0, atol=1e-12)
+
+
+def test_linear_position_sees_where_the_window_is(runs: list[Run]):
+    """ "linear_position": the newest input is the absolute position, so a shifted window predicts differently."""
+    w = ann.windows(_reference(300, 5), 40, 1)[100:110]
+    shift = np.full_like(w, 0.02)
+    for norm, invariant in (("linear", True), ("linear_position", False)):
+        m = ann.AxisModel(epochs=1, seed=0, normalisation=norm, **SMALL).fit(runs[:3], "x")
+        moved = m.predict_windows(w + shift) - 0.02
+        assert np.allclose(moved, m.predict_windows(w), rtol=0, atol=1e-12) == invariant
+    assert m.net_.position and float(m.net_.in_scale[-1]) > 1e-3  # standardised by the spread of positions
 
 
 def test_load_refuses_foreign_files(tmp_path):

@@ -151,18 +151,43 @@ def test_never_worse_than_the_initial_guess(ann, corner):
     assert not again.improved or again.objective_final < again.objective_initial
 
 
+def test_smoothness_weight_keeps_the_correction_smooth(ann, corner):
+    """smooth_weight penalises Σ‖Δ²δr‖²: a larger weight gives a smoother correction, still an improvement."""
+    target, alpha = corner
+
+    def roughness(res):
+        return float(np.sum(np.diff(res.r - target, n=2, axis=0) ** 2))
+
+    rough = _run((ann, ann), target, alpha, smooth_weight=0.0)
+    smooth = _run((ann, ann), target, alpha, smooth_weight=100.0)
+    assert smooth.improved and smooth.objective_final < smooth.objective_initial
+    assert roughness(smooth) < 0.5 * roughness(rough)
+    with pytest.raises(PrecompError, match="smooth_weight"):
+        small_config(smooth_weight=-1.0)
+
+
+def test_end_samples_bind_the_tangential_error_too(ann, corner):
+    """With end_samples, the first and last samples are held within μ along the path as well."""
+    target, alpha = corner
+    # a start far ahead along the path: only the tangential bound pulls it back
+    res = _run((ann, ann), target, alpha, end_samples=3)
+    err = res.gamma - target
+    tangential = np.abs(np.cos(alpha) * err[:, 0] + np.sin(alpha) * err[:, 1])
+    normal = np.column_stack([-np.sin(alpha), np.cos(alpha)])
+    assert np.all(tangential[[0, 1, 2, -3, -2, -1]] <= TOL * 1.01 + res.slack_sum)
+    _, slack = penalised(res.gamma, target, normal, np.full(len(alpha), TOL), end_samples=3)
+    assert slack == pytest.approx(res.slack_sum, abs=1e-12)
+
+
 def test_limits_of_the_machine_hold_strictly(fir, corner):
     """With a machine whose acceleration limit binds, r still passes check_limits."""
     target, alpha = corner
     tight = Limits.from_values([-0.19, 0.19], 1.5, 4.0)
-    free = solve_stage2(
-        (fir, fir), target, target.copy(), alpha, TOL, 2.0, 0.5, LIMITS, config=small_config(), lower_bound=False
-    )
+    cfg = small_config(smooth_weight=0.0)  # unsmoothed, the free answer needs the most acceleration
+    free = solve_stage2((fir, fir), target, target.copy(), alpha, TOL, 2.0, 0.5, LIMITS, config=cfg, lower_bound=False)
     acc = np.abs(np.diff(np.vstack([free.r[:1], free.r, free.r[-1:]]), 2, axis=0)).max() * 400**2
     assert acc > 4.0  # the unconstrained answer would break the tight limit
-    res = solve_stage2(
-        (fir, fir), target, target.copy(), alpha, TOL, 2.0, 0.5, tight, config=small_config(), lower_bound=False
-    )
+    res = solve_stage2((fir, fir), target, target.copy(), alpha, TOL, 2.0, 0.5, tight, config=cfg, lower_bound=False)
     assert res.success, res.message
     assert not check_limits(Trajectory(res.r), tight)
     assert res.cost_final < 0.1 * res.cost_initial
@@ -185,8 +210,17 @@ def test_initial_guess_outside_the_limits_is_flagged(fir, corner):
 def test_windows_agree_with_the_full_horizon(fir):
     # a sharp corner at speed: the output bounds make it unreachable, so the optimum has a real cost
     target, alpha = toy.corner_target(side_m=0.006, speed_m_s=0.03, radius_m=1e-5, dwell_s=0.1)
-    full = _run((fir, fir), target, alpha)
-    win = _run((fir, fir), target, alpha, full_horizon_max_samples=100, window_samples=120, overlap_samples=60)
+    # smooth_weight 0: with it, each window penalises its change to its own warm start (a different problem)
+    full = _run((fir, fir), target, alpha, smooth_weight=0.0)
+    win = _run(
+        (fir, fir),
+        target,
+        alpha,
+        full_horizon_max_samples=100,
+        window_samples=120,
+        overlap_samples=60,
+        smooth_weight=0.0,
+    )
     assert win.windows >= 3 and full.windows == 1
     assert win.success and full.success
     assert full.lower_bound > 0

@@ -49,7 +49,7 @@ if TYPE_CHECKING:
 CONFIG_PATH = Path(__file__).with_name("ann.toml")
 FILE_FORMAT = "precomp.ann"
 FILE_VERSION = 1
-NORMALISATIONS = ("relative", "linear", "absolute")
+NORMALISATIONS = ("relative", "linear", "linear_position", "absolute")
 
 
 def load_defaults(path: str | os.PathLike = CONFIG_PATH) -> dict[str, Any]:
@@ -76,7 +76,9 @@ def _net_class() -> Any:
     class _AxisNet(nn.Module):
         """MLP with the normalisation as buffers: forward maps windows (B × h, m) to outputs (B, m)."""
 
-        def __init__(self, history: int, hidden: Sequence[int], slope: float, relative: bool, linear: bool) -> None:
+        def __init__(
+            self, history: int, hidden: Sequence[int], slope: float, relative: bool, linear: bool, position: bool
+        ) -> None:
             super().__init__()
             layers: list[nn.Module] = []
             n_in = history
@@ -86,6 +88,7 @@ def _net_class() -> Any:
             layers.append(nn.Linear(n_in, 1))
             self.mlp = nn.Sequential(*layers)
             self.relative = relative
+            self.position = position
             self.register_buffer("in_offset", torch.zeros(history))
             self.register_buffer("in_scale", torch.ones(history))
             self.register_buffer("out_offset", torch.zeros(()))
@@ -98,7 +101,9 @@ def _net_class() -> Any:
         def normalise_inputs(self, windows: torch.Tensor) -> torch.Tensor:
             """Network inputs from windows in m."""
             if self.relative:
-                windows = windows - windows[:, -1:]
+                rel = windows - windows[:, -1:]
+                # the newest relative input is always 0: "linear_position" puts the absolute position there
+                windows = torch.cat([rel[:, :-1], windows[:, -1:]], dim=1) if self.position else rel
             return (windows - self.in_offset) / self.in_scale
 
         def linear_part(self, windows: torch.Tensor) -> torch.Tensor:
@@ -122,13 +127,14 @@ def AxisNet(  # noqa: N802 - a factory standing in for the lazily built class
     slope: float = 0.01,
     relative: bool = True,
     linear: bool = False,
+    position: bool = False,
 ) -> Any:
     """The paper's per-axis MLP (Fig. 4): ``history`` inputs, LeakyReLU hidden layers, one output.
 
     Returns a ``torch.nn.Module``; with the defaults it has 117 322 weights (``linear`` adds a fixed
     FIR predictor as buffers, not trained weights).
     """
-    return _net_class()(history, tuple(int(n) for n in hidden), slope, relative, linear)
+    return _net_class()(history, tuple(int(n) for n in hidden), slope, relative, linear, position)
 
 
 def n_weights(net: Any) -> int:
@@ -355,8 +361,9 @@ class AxisModel:
             self.history,
             self.hidden,
             self.leaky_slope,
-            relative=self.normalisation in ("relative", "linear"),
-            linear=self.normalisation == "linear",
+            relative=self.normalisation in ("relative", "linear", "linear_position"),
+            linear=self.normalisation in ("linear", "linear_position"),
+            position=self.normalisation == "linear_position",
         )
 
     # ---- fitting
@@ -435,6 +442,7 @@ class AxisModel:
         pick = np.sort(rng.choice(len(train), size=n, replace=False)) if n < len(train) else np.arange(len(train))
         w = train.window_view()[train.starts[pick]]
         y = train.target[pick]
+        newest = w[:, -1].copy()
         if net.relative:
             w = w - w[:, -1:]
             y = y - train.seq[train.starts[pick] + self.history - 1]
@@ -443,6 +451,8 @@ class AxisModel:
             net.lin_w.copy_(torch.as_tensor(lin_w))
             net.lin_b.fill_(lin_b)
             y = y - (w @ lin_w + lin_b)
+        if net.relative and net.position:
+            w[:, -1] = newest
         in_offset, in_scale = w.mean(axis=0), w.std(axis=0)
         in_scale = np.maximum(in_scale, max(float(in_scale.max()) * 1e-3, 1e-9))
         out_offset, out_scale = float(y.mean()), max(float(y.std()), 1e-9)
@@ -626,6 +636,7 @@ class AxisModel:
             "layers": [(m.weight.numpy().copy(), m.bias.numpy().copy()) for m in linear],
             "slope": self.leaky_slope,
             "relative": bool(net.relative),
+            "position": bool(net.position),
             "lin_w": net.lin_w.numpy().copy() if net.linear else None,
             "lin_b": float(net.lin_b) if net.linear else 0.0,
             "in_offset": net.in_offset.numpy().copy(),
@@ -700,7 +711,10 @@ def numpy_forward(weights: dict[str, Any], windows_m: np.ndarray) -> np.ndarray:
     """Outputs (M,) in m of :meth:`AxisModel.numpy_weights` for windows (M × history, m), in NumPy."""
     w = np.asarray(windows_m, dtype=float)
     rel = w - w[:, -1:] if weights["relative"] else w
-    x = (rel - weights["in_offset"]) / weights["in_scale"]
+    inputs = rel
+    if weights["relative"] and weights.get("position"):
+        inputs = np.concatenate([rel[:, :-1], w[:, -1:]], axis=1)
+    x = (inputs - weights["in_offset"]) / weights["in_scale"]
     *hidden, (w_out, b_out) = weights["layers"]
     for wl, bl in hidden:
         x = x @ wl.T + bl

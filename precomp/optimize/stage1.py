@@ -50,7 +50,7 @@ Progress = Callable[[str], None]
 class Stage1Config:
     """Stage-1 settings; defaults come from the ``[stage1]`` table of ``optimize.toml`` (documented there)."""
 
-    spacing_per_tolerance: float = 7.5
+    spacing_per_tolerance: float = 4.5
     min_points: int = 50
     max_points: int = 2500
     rk4_substeps: int = 3

@@ -77,6 +77,8 @@ class Stage2Config:
     """Stage-2 settings; defaults in ``optimize.toml`` ``[stage2]`` (documented there)."""
 
     penalty_per_um: float
+    smooth_weight: float
+    end_samples: int
     full_horizon_max_samples: int
     window_samples: int
     overlap_samples: int
@@ -132,6 +134,8 @@ class Stage2Config:
             )
         if self.penalty_per_um <= 0 or not 0 <= self.limit_margin < 0.5:
             raise PrecompError("stage 2: penalty_per_um must be > 0 and limit_margin in [0, 0.5)")
+        if self.smooth_weight < 0:
+            raise PrecompError(f"stage 2: smooth_weight must be >= 0, got {self.smooth_weight}")
 
     def with_(self, **changes: Any) -> Stage2Config:
         """A copy with some settings changed (validated)."""
@@ -566,6 +570,20 @@ def _solve_window(
     mu_um = pb.tol[s:e] * UM
     lin.add(A_tol, np.zeros(L), -np.inf, mu_um)
     lin.add(A_tol2, np.zeros(L), -np.inf, mu_um)
+    ends = _end_samples(s, e, pb.M, cfg.end_samples)
+    if ends.size:
+        # at rest at the part's start and end point: the tangential component too, |t·e| − σ ≤ μ (t = (n_y, −n_x))
+        k = ends - s
+        n_k = len(k)
+        for sign in (1.0, -1.0):
+            A_t = sps.csr_matrix(
+                (
+                    np.concatenate([sign * nrm[k, 1], -sign * nrm[k, 0], -np.ones(n_k)]),
+                    (np.tile(np.arange(n_k), 3), np.concatenate([i_e + k, i_e + L + k, i_sig + k])),
+                ),
+                shape=(n_k, nx),
+            )
+            lin.add(A_t, np.zeros(n_k), -np.inf, mu_um[k])
 
     lo_m, hi_m = pb.limits.position_m[:, 0], pb.limits.position_m[:, 1]
     dt = 1.0 / pb.rate_hz
@@ -614,14 +632,18 @@ def _solve_window(
     x0[:i_e] = np.clip(0.0, lbx[:i_e], ubx[:i_e])
     e0 = wm.e(x0[:i_e])
     x0[i_e:i_sig] = e0
-    x0[i_sig:] = np.maximum(0.0, np.abs(nrm[:, 0] * e0[:L] + nrm[:, 1] * e0[L:]) - mu_um)
+    x0[i_sig:] = tolerance_excess(np.column_stack([e0[:L], e0[L:]]), nrm, mu_um, ends - s)
 
     w = 1.0 / L  # objective scale: per sample
     rho = cfg.penalty_per_um
+    rough = _roughness(L, nx, i_dr, cfg.smooth_weight)  # S with δrᵀ S δr = λ Σ‖Δ²δr‖² (µm²)
 
     def objective(x: np.ndarray) -> float:
         ee = x[i_e:i_sig]
-        return w * (float(ee @ ee) + rho * float(x[i_sig:].sum()))
+        value = float(ee @ ee) + rho * float(x[i_sig:].sum())
+        if rough is not None:
+            value += float(x @ (rough @ x))
+        return w * value
 
     x = ca.MX.sym("x", nx)
     con = _Constraints(wm, A_lin, nx)
@@ -629,16 +651,19 @@ def _solve_window(
     g = G(x)
     jac_g = _jac_g_function(con)
     f = w * (ca.sumsqr(x[i_e:i_sig]) + rho * ca.sum1(x[i_sig:]))
+    hdiag = np.zeros(nx)
+    hdiag[i_e:i_sig] = 2.0 * w
+    h_const = sps.diags(hdiag)
+    if rough is not None:
+        f = f + w * ca.dot(x, _casadi_sparse(rough) @ x)
+        h_const = h_const + 2.0 * w * rough
     lam_f = ca.MX.sym("lam_f")
     lam_g = ca.MX.sym("lam_g", g.shape[0])
     p = ca.MX.sym("p", 0)
-    hdiag = np.zeros(nx)
-    hdiag[i_e:i_sig] = 2.0 * w
-    h_sp = ca.Sparsity.diag(nx)
     hess = ca.Function(
         "stage2_hess",
         [x, p, lam_f, lam_g],
-        [lam_f * ca.DM(h_sp, hdiag)],
+        [lam_f * _casadi_sparse(sps.triu(h_const))],
         ["x", "p", "lam_f", "lam_g"],
         ["triu_hess_gamma_x_x"],
     )
@@ -650,7 +675,7 @@ def _solve_window(
         z[:i_e] = dr
         ee = wm.e(dr)
         z[i_e:i_sig] = ee
-        z[i_sig:] = np.maximum(0.0, np.abs(nrm[:, 0] * ee[:L] + nrm[:, 1] * ee[L:]) - mu_um)
+        z[i_sig:] = tolerance_excess(np.column_stack([ee[:L], ee[L:]]), nrm, mu_um, ends - s)
         v = A_lin @ z
         excess = np.maximum(v - ub_lin, lb_lin - v)
         # r's bounds were tightened by the margins; an iterate may use half of them (check_limits decides at the end)
@@ -715,6 +740,33 @@ def _solve_window(
     best_x = final if (r_ok and out_excess <= allowed and val <= track.value) else track.x
     r_win = wm.base_r + best_x[:i_e].reshape(2, L).T / UM
     return r_win, status, iters
+
+
+def _roughness(L: int, nx: int, i_dr: int, weight: float) -> Any:
+    """Sparse nx × nx matrix S with xᵀ S x = weight · Σ_axes Σ_k (δr_{k+1} − 2 δr_k + δr_{k−1})² (None if 0).
+
+    Penalising the correction's second differences keeps r as smooth as the stage-1 input it starts from:
+    the machine would accept corrections up to its 40 m/s² (250 µm per sample² at 400 Hz), but the ANNs
+    learned only smooth references and mispredict jagged ones, which the optimizer otherwise exploits.
+    """
+    import scipy.sparse as sps
+
+    if weight <= 0 or L < 3:
+        return None
+    d2 = sps.diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(L - 2, L))
+    block = (d2.T @ d2) * weight
+    out = sps.lil_matrix((nx, nx))
+    out[i_dr : i_dr + 2 * L, i_dr : i_dr + 2 * L] = sps.block_diag([block, block])
+    return out.tocsr()
+
+
+def _casadi_sparse(m: Any) -> Any:
+    """A scipy sparse matrix as a casadi DM with the same sparsity."""
+    import casadi as ca
+
+    c = m.tocsc()
+    c.sort_indices()
+    return ca.DM(ca.Sparsity(c.shape[0], c.shape[1], c.indptr.tolist(), c.indices.tolist()), c.data)
 
 
 @dataclass
@@ -808,11 +860,31 @@ def normals(alpha: np.ndarray) -> np.ndarray:
     return np.column_stack([-np.sin(alpha), np.cos(alpha)])
 
 
-def penalised(gamma: np.ndarray, target: np.ndarray, normal: np.ndarray, tol: np.ndarray) -> tuple[float, float]:
-    """(cost Σ‖γ − Ξ̄‖² in m², slack Σ max(0, |n·(γ − Ξ̄)| − μ) in m)."""
+def tolerance_excess(
+    err: np.ndarray, normal: np.ndarray, tol: np.ndarray, both: np.ndarray | None = None
+) -> np.ndarray:
+    """Per sample, how far the error (M, 2) leaves the tolerance: max(0, |n·e| − μ), and at the samples
+    ``both`` (indices) also the tangential component's excess |t·e| − μ."""
+    excess = np.maximum(0.0, np.abs(np.sum(normal * err, axis=1)) - tol)
+    if both is not None and len(both):
+        dt = np.abs(normal[both, 1] * err[both, 0] - normal[both, 0] * err[both, 1])
+        excess[both] = np.maximum(excess[both], dt - np.broadcast_to(tol, excess.shape)[both])
+    return excess
+
+
+def _end_samples(s: int, e: int, M: int, n: int) -> np.ndarray:
+    """Indices in [s, e) among the first and last ``n`` samples of the M-sample trajectory."""
+    idx = np.unique(np.concatenate([np.arange(min(n, M)), np.arange(max(M - n, 0), M)]))
+    return idx[(idx >= s) & (idx < e)]
+
+
+def penalised(
+    gamma: np.ndarray, target: np.ndarray, normal: np.ndarray, tol: np.ndarray, end_samples: int = 0
+) -> tuple[float, float]:
+    """(cost Σ‖γ − Ξ̄‖² in m², slack Σ tolerance_excess in m, both components at the ``end_samples``)."""
     err = gamma - target
-    dn = np.abs(np.sum(normal * err, axis=1))
-    return float(np.sum(err * err)), float(np.sum(np.maximum(0.0, dn - tol)))
+    both = _end_samples(0, len(err), len(err), end_samples)
+    return float(np.sum(err * err)), float(np.sum(tolerance_excess(err, normal, tol, both)))
 
 
 def target_deviation(gamma: np.ndarray, target: np.ndarray, contours: Any = None) -> np.ndarray:
@@ -920,7 +992,7 @@ def _solve(
     v_out, a_out, al = pb.v_out, pb.a_out, pb.alpha
     penalty_m = cfg.penalty_per_um / UM
     gamma0 = predict(models, r_init)
-    cost0, slack0 = penalised(gamma0, tgt, pb.normal, tol)
+    cost0, slack0 = penalised(gamma0, tgt, pb.normal, tol, cfg.end_samples)
     obj0 = cost0 + penalty_m * slack0
 
     lb = math.nan
@@ -954,7 +1026,7 @@ def _solve(
         if progress is not None:
             progress(iters_total, done, len(wins))
 
-    cost1, slack1 = penalised(gamma, tgt, pb.normal, tol)
+    cost1, slack1 = penalised(gamma, tgt, pb.normal, tol, cfg.end_samples)
     obj1 = cost1 + penalty_m * slack1
     dev0 = target_deviation(gamma0, tgt, contours)
     dev1 = target_deviation(gamma, tgt, contours)
