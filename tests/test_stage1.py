@@ -19,10 +19,12 @@ from precomp.geometry import Contour  # noqa: E402
 from precomp.metrics import deviation  # noqa: E402
 from precomp.optimize.stage1 import (  # noqa: E402
     Stage1Error,
+    corner_arc_lengths,
     held_drift,
     load_config,
     n_points_for,
     simulate_foh,
+    snap_to_corners,
     solve_stage1,
     solve_stage1_receding,
 )
@@ -338,3 +340,19 @@ def test_stage1_paper_operator_bounds_turning_only(square: Contour) -> None:
     assert np.max(paper_acceleration(paper.gamma, paper.dtau)) <= 1.0 * (1 + 1e-6)
     assert paper.T_s < 0.9 * chord.T_s
     assert np.max(np.abs(paper.acceleration)) > 1.5
+
+
+def test_points_snap_to_sharp_corners() -> None:
+    """The point nearest each sharp corner is moved onto it; smooth turns and the start point stay put."""
+    sq = Contour(np.array([[0.0, 0.0], [0.01, 0.0], [0.01, 0.01], [0.0, 0.01]]), name="sq")
+    corners = corner_arc_lengths(sq, 20.0)
+    np.testing.assert_allclose(corners, [0.0, 0.01, 0.02, 0.03])
+    s = np.linspace(0.0, sq.length, 28)  # spacing 1.48 mm: no point lies on the corners at 10, 20, 30 mm
+    snapped = snap_to_corners(s, corners)
+    for c in corners[1:]:
+        assert np.min(np.abs(snapped - c)) < 1e-15  # a point on every corner
+    assert snapped[0] == 0.0 and snapped[-1] == sq.length and np.all(np.diff(snapped) > 0)
+    assert np.count_nonzero(snapped != s) == 3  # only the three nearest points moved
+    # a fine circle turns by 360/200 = 1.8° per vertex: no corners
+    phi = np.linspace(0, 2 * np.pi, 200, endpoint=False)
+    assert corner_arc_lengths(Contour(0.01 * np.column_stack([np.cos(phi), np.sin(phi)]), name="c"), 20.0).size == 0

@@ -51,6 +51,7 @@ class Stage1Config:
     """Stage-1 settings; defaults come from the ``[stage1]`` table of ``optimize.toml`` (documented there)."""
 
     spacing_per_tolerance: float = 4.5
+    corner_snap_deg: float = 20.0
     min_points: int = 50
     max_points: int = 2500
     rk4_substeps: int = 3
@@ -357,17 +358,55 @@ def n_points_for(length_m: float, tol_m: float, config: Stage1Config) -> int:
     return int(min(max(n, config.min_points), config.max_points))
 
 
+def corner_arc_lengths(contour: Contour, min_turn_deg: float) -> np.ndarray:
+    """Arc lengths (m) of the contour's vertices where its direction turns by more than ``min_turn_deg``."""
+    start, end = contour.segments()
+    d = end - start
+    theta = np.arctan2(d[:, 1], d[:, 0])
+    turn = np.abs(np.angle(np.exp(1j * (theta - np.roll(theta, 1)))))  # at vertex i, between segments i-1 and i
+    seg_len = np.hypot(d[:, 0], d[:, 1])
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]])
+    return cum[turn > math.radians(min_turn_deg)]
+
+
+def snap_to_corners(s: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """``s`` (increasing, m) with the interior point nearest each corner moved onto it (one corner per point)."""
+    out = s.copy()
+    taken = np.zeros(len(s), dtype=bool)
+    taken[[0, -1]] = True  # the start/end point stays where the part starts
+    for c in corners:
+        k = int(np.argmin(np.abs(s - c)))
+        if not taken[k] and s[k - 1] < c < s[k + 1]:
+            out[k] = c
+            taken[k] = True
+    return out
+
+
 def _sample_path(
-    contour: Contour, n_points: int, tol_m: float, a: np.ndarray, v: np.ndarray, limits: Limits | None
+    contour: Contour,
+    n_points: int,
+    tol_m: float,
+    a: np.ndarray,
+    v: np.ndarray,
+    limits: Limits | None,
+    corner_snap_deg: float = 0.0,
 ) -> _Path:
-    """N points from s = 0 to s = length (the start point again: a closed contour is traced once)."""
+    """N points from s = 0 to s = length (the start point again: a closed contour is traced once).
+
+    Equally spaced in arc length, except that with ``corner_snap_deg`` > 0 the point nearest each sharper
+    corner is moved onto it: between two points the output may cut a corner unseen, by up to
+    ~Δs/2 · cos(θ/2) for a corner of interior angle θ (32 µm at Δs = 90 µm and 90°).
+    """
     length = float(contour.length)
     samples = contour.sample(length / (n_points - 1))
     if samples.s.shape[0] != n_points - 1:
         raise PrecompError(f"stage 1: contour sampling gave {samples.s.shape[0]} points, expected {n_points - 1}")
     s = np.append(samples.s, length)
-    xy = np.vstack([samples.xy, np.asarray(contour.at(length), dtype=float).reshape(1, 2)])
-    alpha = np.append(samples.alpha, samples.alpha[0])
+    if corner_snap_deg > 0:
+        s = snap_to_corners(s, corner_arc_lengths(contour, corner_snap_deg))
+    xy = np.vstack([contour.at(s[:-1]), np.asarray(contour.at(length), dtype=float).reshape(1, 2)])
+    alpha = contour.tangent_angle(s[:-1])
+    alpha = np.append(alpha, alpha[0])
     tan = np.column_stack([np.cos(alpha), np.sin(alpha)])
     nrm = np.column_stack([-tan[:, 1], tan[:, 0]])
     box = None
@@ -844,7 +883,7 @@ def _setup(
         n_points = n_points_for(float(contour.length), tol_m, cfg)
     if int(n_points) < 3:
         raise PrecompError(f"stage 1: need at least 3 points, got {n_points}")
-    path = _sample_path(contour, int(n_points), tol_m, a, v, limits)
+    path = _sample_path(contour, int(n_points), tol_m, a, v, limits, cfg.corner_snap_deg)
     guess, scale = _initial_guess(path, model, cfg)
     return cfg, model, path, guess, scale
 
