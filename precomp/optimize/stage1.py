@@ -51,7 +51,7 @@ class Stage1Config:
     """Stage-1 settings; defaults come from the ``[stage1]`` table of ``optimize.toml`` (documented there)."""
 
     spacing_per_tolerance: float = 4.5
-    corner_snap_deg: float = 20.0
+    corner_snap_deg: float = 0.0
     min_points: int = 50
     max_points: int = 2500
     rk4_substeps: int = 3
