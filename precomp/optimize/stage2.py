@@ -4,9 +4,10 @@ The time grid is fixed (400 Hz along stage 1's time law); the decision variable 
 input r (both axes), the outputs γ_i = f_axis(r_{i-h..i-1}) come from the per-axis
 sequence models (the ANNs of eq. 4), and the problem is
 
-    min Σ ‖γ_i − Ξ̄_i‖² + ρ Σ σ_i
+    min Σ ‖γ_i − Ξ̄_i‖² + ρ Σ σ_i + λ Σ ‖Δ²δr_i‖²     (λ: smooth_weight; δr = r − stage 1's r)
     s.t. γ = f(r),
-         |n_i · (γ_i − Ξ̄_i)| ≤ μ_i + σ_i,  σ ≥ 0     (tolerance as an exact L1 penalty)
+         |n_i · (γ_i − Ξ̄_i)| ≤ μ_i + σ_i,  σ ≥ 0     (tolerance as an exact L1 penalty;
+                                                     optionally the tangential part too at the ends)
          γ in the workspace, |∂γ| ≤ v_max, |∂²γ| ≤ a_max  (per axis, finite differences)
          r within the machine's limits (position, velocity, acceleration, with rest
          before the first and after the last sample, as :func:`precomp.trajectory.check_limits`).
