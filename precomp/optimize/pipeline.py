@@ -143,6 +143,27 @@ def _stage2_inputs(contour: Contour, s1: Any, rate_hz: float) -> tuple[np.ndarra
     return target, r0, alpha
 
 
+def baseline_if_predicted_better(
+    contour: Contour, ref: Trajectory, predicted: ContourMetrics, anns: Sequence[Any], limits: Any
+) -> tuple[Trajectory, ContourMetrics] | None:
+    """The same-time baseline and its predicted metrics, if the ANNs predict it a lower L2 than ``ref``'s.
+
+    Slow time laws (low a_max) leave the plain constant-speed reference within a few µm, below what the
+    models' error lets the optimization reach (letter r at a_max 0.1, 5.8 s: predicted L2 3.5 µm for the
+    baseline against 8.9 µm optimized; measured 3.6 and 9.6 µm). precomp then returns the baseline rather than
+    a reference it predicts to be worse. Only a baseline within the machine's ``limits`` is considered.
+    """
+    plain = baseline(contour, (len(ref.r) - 1) / ref.rate_hz, ref.rate_hz)
+    if len(plain.r) != len(ref.r) or check_limits(plain, limits):
+        return None
+    gamma = np.column_stack([anns[a].predict(plain.r[:, a]) for a in range(2)])
+    metrics = l1_l2_linf(Trajectory(gamma, rate_hz=ref.rate_hz), contour)
+    if metrics.l2_m >= predicted.l2_m:
+        return None
+    meta = {**ref.meta, "method": "precomp optimize: the same-time baseline (predicted better)"}
+    return Trajectory(plain.r, rate_hz=ref.rate_hz, meta=meta), metrics
+
+
 def optimize_contour(
     contour: Contour,
     models: Any,
@@ -185,10 +206,18 @@ def optimize_contour(
         raise PrecompError(f"{contour.name}: no trajectory within the machine's limits ({violations[0].describe()})")
     gamma = s2.gamma if s2.success else np.column_stack([anns[a].predict(ref.r[:, a]) for a in range(2)])
     predicted = l1_l2_linf(Trajectory(gamma, rate_hz=rate_hz), contour)
+    remarks: list[str] = []
+    plain = baseline_if_predicted_better(contour, ref, predicted, anns, limits)
+    if plain is not None:
+        remarks.append(
+            f"the same-time baseline is predicted better (L2 {plain[1].l2_m * 1e6:.1f} against "
+            f"{predicted.l2_m * 1e6:.1f} µm): returned it"
+        )
+        ref, predicted = plain
     if predicted.linf_m > tol_m * 1.001:  # the tolerance is an exact penalty in stage 2, so it can be missed
         notes.append(f"predicted L∞ {predicted.linf_m * 1e6:.1f} µm exceeds the tolerance {tol_m * 1e6:.1f} µm")
     best_found = bool(notes) or not s1.success
-    message = "; ".join(notes) if notes else "ok"
+    message = "; ".join(notes + remarks) if notes or remarks else "ok"
     ref = ref.with_meta(best_found=best_found, tol_m=tol_m, a_max_m_s2=a_max, v_max_m_s=v_max, message=message)
     return ContourResult(
         contour=contour.name,
