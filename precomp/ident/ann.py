@@ -17,7 +17,8 @@ Normalisation (``"relative"``, the default, position invariant): the network see
 ``(gamma_i - window[-1] - out_offset) / out_scale``; ``"linear"`` is relative too and
 subtracts, besides, a least-squares linear prediction ``lin_w · (window - window[-1]) + lin_b``
 fitted to the training windows before training, so the MLP learns only what a linear FIR model
-of the window cannot (the nonlinear part); ``"absolute"`` standardises the plain positions instead.
+of the window cannot (the nonlinear part); ``"linear_position"`` is ``"linear"`` with the absolute position
+in the newest input (position-dependent forces); ``"absolute"`` standardises the plain positions instead.
 The normalisation lives inside the torch module, so :meth:`AxisModel.predict`
 and :meth:`AxisModel.jacobian` are in metres and include it.
 
@@ -132,7 +133,8 @@ def AxisNet(  # noqa: N802 - a factory standing in for the lazily built class
     """The paper's per-axis MLP (Fig. 4): ``history`` inputs, LeakyReLU hidden layers, one output.
 
     Returns a ``torch.nn.Module``; with the defaults it has 117 322 weights (``linear`` adds a fixed
-    FIR predictor as buffers, not trained weights).
+    FIR predictor as buffers, not trained weights; ``position`` puts the absolute position in the newest
+    input, which is always 0 when relative).
     """
     return _net_class()(history, tuple(int(n) for n in hidden), slope, relative, linear, position)
 
