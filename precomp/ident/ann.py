@@ -974,9 +974,9 @@ def optimize_and_collect(
     rng = np.random.default_rng(np.random.SeedSequence([seed, generation, 0x6E6]))
     parts = generation_contours(rng, machine.limits, cfg)
     seeds = [int(rng.integers(2**31)) for _ in parts]
+    paths = [Path(out_dir) / f"gen{generation}_{k:05d}.mcap" for k in range(len(parts))]
     todo = []
-    for k, (contour, a_max) in enumerate(parts):
-        path = Path(out_dir) / f"gen{generation}_{k:05d}.mcap"
+    for k, ((contour, a_max), path) in enumerate(zip(parts, paths, strict=True)):
         if not path.exists():
             todo.append(
                 (
@@ -1001,7 +1001,7 @@ def optimize_and_collect(
         for task in todo:
             _report(_optimize_and_run(task), bar)
     bar.close()
-    return [p for k in range(len(parts)) if (p := Path(out_dir) / f"gen{generation}_{k:05d}.mcap").exists()]
+    return [p for p in paths if p.exists()]
 
 
 def _report(message: str | None, bar: Any) -> None:
