@@ -73,6 +73,14 @@ def trained(runs: list[Run]) -> ann.AxisModel:
     return ann.AxisModel(epochs=12, lr=3e-3, seed=1, patience=50, **SMALL).fit(runs, "x")
 
 
+def _linear_part(model: ann.AxisModel, reference: np.ndarray) -> np.ndarray:
+    """The prediction (m) of a "linear" model's fixed linear part alone, from its NumPy weights."""
+    wts = model.numpy_weights()
+    w = ann.windows(reference, model.history, model.lag)
+    y = (w - w[:, -1:]) @ wts["lin_w"] + wts["lin_b"] + w[:, -1]
+    return y + wts["periodic"].numpy(w) @ wts["per_w"] if wts["per_w"] is not None else y
+
+
 # --------------------------------------------------------------------------- structure
 
 
@@ -141,13 +149,9 @@ def test_small_ann_learns_the_stand_in_machine(trained: ann.AxisModel, runs: lis
     rms_naive, rms = np.sqrt(np.mean(naive**2)), np.sqrt(np.mean(err**2))
     assert rms < 0.25 * rms_naive
     assert trained.validation_["rms_um"] == pytest.approx(rms * 1e6, rel=1e-9)
-    # the MLP learns what the fixed linear FIR part (normalisation "linear") misses: friction and cogging
-    wts = trained.numpy_weights()
-    fir = []
-    for r in val:
-        w = ann.windows(r.reference.r[:, 0], 40, 1)
-        fir.append((w - w[:, -1:]) @ wts["lin_w"] + wts["lin_b"] + w[:, -1] - r.measured[:, 0])
-    assert rms < 0.8 * np.sqrt(np.mean(np.concatenate(fir) ** 2))
+    # the MLP learns what the fixed linear part (normalisation "linear") misses: friction
+    lin = [_linear_part(trained, r.reference.r[:, 0]) - r.measured[:, 0] for r in val]
+    assert rms < 0.8 * np.sqrt(np.mean(np.concatenate(lin) ** 2))
     first, last = trained.history_[0]["val_rms_um"], min(h["val_rms_um"] for h in trained.history_)
     assert last < 0.8 * first
 
@@ -180,20 +184,41 @@ def test_absolute_normalisation_also_trains(runs: list[Run]):
         ann.AxisModel(normalisation="log")
 
 
-def test_linear_normalisation_holds_the_least_squares_fir(runs: list[Run]):
+def test_linear_normalisation_holds_the_least_squares_fit(runs: list[Run]):
     m = ann.AxisModel(epochs=1, seed=0, normalisation="linear", **SMALL).fit(runs[:4], "x")
+    assert m.net_.periodic == m.periodic and m.periodic.position_m  # ann.toml's default: periodic features on
     train = [r for r in runs[:4] if r.meta["name"] in set(m.meta["train_runs"])]
     w = np.concatenate([ann.windows(r.reference.r[:, 0], 40, 1) for r in train])
     y = np.concatenate([r.measured[:, 0] for r in train]) - w[:, -1]
-    x = np.column_stack([w - w[:, -1:], np.ones(len(w))])
+    x = np.column_stack([w - w[:, -1:], np.ones(len(w)), m.periodic.numpy(w)])
     coef = np.linalg.lstsq(x, y, rcond=None)[0]
-    fir = x @ np.append(m.net_.lin_w.numpy(), float(m.net_.lin_b))
+    lin = np.concatenate([_linear_part(m, r.reference.r[:, 0]) for r in train]) - w[:, -1]
     # the windows of smooth references are nearly collinear, so compare fits, not coefficients
-    rms_fir, rms_lstsq = np.sqrt(np.mean((fir - y) ** 2)), np.sqrt(np.mean((x @ coef - y) ** 2))
-    assert rms_lstsq * (1 - 1e-9) <= rms_fir <= 1.01 * rms_lstsq
-    assert rms_fir < 0.3 * np.sqrt(np.mean(y**2))  # the FIR part alone beats the naive predictor by far
+    rms_lin, rms_lstsq = np.sqrt(np.mean((lin - y) ** 2)), np.sqrt(np.mean((x @ coef - y) ** 2))
+    assert rms_lstsq * (1 - 1e-9) <= rms_lin <= 1.01 * rms_lstsq
+    assert rms_lin < 0.3 * np.sqrt(np.mean(y**2))  # the linear part alone beats the naive predictor by far
     rel = ann.AxisModel(epochs=1, seed=0, normalisation="relative", **SMALL).fit(runs[:4], "x")
-    assert not hasattr(rel.net_, "lin_w") and "lin_w" not in rel.net_.state_dict()
+    assert not hasattr(rel.net_, "lin_w") and "lin_w" not in rel.net_.state_dict() and rel.net_.periodic is None
+
+
+def test_periodic_features_learn_a_position_periodic_error_a_relative_fir_cannot():
+    """An error that repeats every 4 mm along the track: the linear part with periodic features predicts it."""
+    series = []
+    for seed in range(6):
+        r = _reference(1200, seed)
+        newest = np.concatenate([[r[0]], r[:-1]])  # lag 1: the newest window sample is r_{i-1}
+        series.append((r, newest + 5e-6 * np.sin(2 * np.pi * newest / 0.004 + 0.3)))
+    errs = {}
+    for name, periods in (("with", [0.004]), ("without", [])):
+        m = ann.AxisModel(epochs=1, seed=0, normalisation="linear", periodic_position_m=periods, **SMALL)
+        m.fit_series(series[:5])
+        errs[name] = np.sqrt(np.mean((_linear_part(m, series[5][0]) - series[5][1]) ** 2))
+    assert errs["without"] > 2e-6 and errs["with"] < 0.02 * errs["without"]
+    feats = ann.PeriodicFeatures((0.004, 0.002), (0.024,), taps=5, stride=3)
+    np.testing.assert_array_equal(feats.indices(40), [27, 30, 33, 36, 39])
+    assert feats.indices(8).tolist() == [4, 7] and feats.count(40) == 2 * 3 * 5
+    with pytest.raises(PrecompError, match="positive lengths"):
+        ann.PeriodicFeatures((0.0,))
 
 
 # --------------------------------------------------------------------------- files
@@ -214,20 +239,42 @@ def test_numpy_weights_reproduce_the_torch_model(trained: ann.AxisModel, runs: l
     w = trained.windows(_reference(300, 5))
     got = ann.numpy_forward(trained.numpy_weights(), w)
     np.testing.assert_allclose(got, trained.predict_windows(w), rtol=0, atol=1e-12)
+    assert trained.numpy_weights()["per_w"] is not None  # the periodic features, in torch and in NumPy
     for norm in ("relative", "absolute", "linear_position"):
         m = ann.AxisModel(epochs=1, seed=0, normalisation=norm, **SMALL).fit(runs[:3], "x")
         np.testing.assert_allclose(ann.numpy_forward(m.numpy_weights(), w), m.predict_windows(w), rtol=0, atol=1e-12)
 
 
 def test_linear_position_sees_where_the_window_is(runs: list[Run]):
-    """ "linear_position": the newest input is the absolute position, so a shifted window predicts differently."""
+    """ "linear_position": the newest input is the absolute position, so a shifted window predicts differently.
+
+    "linear" is shift invariant, with periodic features only for shifts by a common multiple of their periods.
+    """
     w = ann.windows(_reference(300, 5), 40, 1)[100:110]
-    shift = np.full_like(w, 0.02)
-    for norm, invariant in (("linear", True), ("linear_position", False)):
-        m = ann.AxisModel(epochs=1, seed=0, normalisation=norm, **SMALL).fit(runs[:3], "x")
-        moved = m.predict_windows(w + shift) - 0.02
-        assert np.allclose(moved, m.predict_windows(w), rtol=0, atol=1e-12) == invariant
+    cases = (
+        ("linear", [], 0.01, True),
+        ("linear", [0.004, 0.002], 0.024, True),  # 24 mm: 6 and 12 periods of cogging, 1 of the ripple
+        ("linear", [0.004, 0.002], 0.01, False),
+        ("linear_position", [], 0.024, False),
+    )
+    for norm, periods, shift, invariant in cases:
+        opts = {**SMALL, "periodic_position_m": periods, "periodic_force_m": [0.024] if periods else []}
+        m = ann.AxisModel(epochs=1, seed=0, normalisation=norm, **opts).fit(runs[:3], "x")
+        moved = m.predict_windows(w + shift) - shift
+        assert np.allclose(moved, m.predict_windows(w), rtol=0, atol=1e-12) == invariant, (norm, periods, shift)
     assert m.net_.position and float(m.net_.in_scale[-1]) > 1e-3  # standardised by the spread of positions
+
+
+def test_files_without_periodic_features_load_as_they_were(runs: list[Run]):
+    """A model file written before the periodic features existed has none, whatever ann.toml now says."""
+    m = ann.AxisModel(epochs=1, seed=0, periodic_position_m=[], periodic_force_m=[], **SMALL).fit(runs[:3], "x")
+    state = m.state()
+    for key in ("periodic_position_m", "periodic_force_m", "periodic_taps", "periodic_stride"):
+        del state["config"][key]
+    back = ann.AxisModel.from_state(state)
+    assert back.net_.periodic is None and not back.periodic.position_m
+    r = runs[0].reference.r[:, 0]
+    np.testing.assert_array_equal(back.predict(r), m.predict(r))
 
 
 def test_load_refuses_foreign_files(tmp_path):

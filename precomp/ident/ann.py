@@ -17,8 +17,10 @@ Normalisation (``"relative"``, the default, position invariant): the network see
 ``(gamma_i - window[-1] - out_offset) / out_scale``; ``"linear"`` is relative too and
 subtracts, besides, a least-squares linear prediction ``lin_w · (window - window[-1]) + lin_b``
 fitted to the training windows before training, so the MLP learns only what a linear FIR model
-of the window cannot (the nonlinear part); ``"linear_position"`` is ``"linear"`` with the absolute position
-in the newest input (position-dependent forces); ``"absolute"`` standardises the plain positions instead.
+of the window cannot (the nonlinear part); with :class:`PeriodicFeatures` that linear part also holds
+position-periodic motor forces (cogging, force ripple), which a relative-input network cannot locate;
+``"linear_position"`` is ``"linear"`` with the absolute position in the newest input (position-dependent
+forces); ``"absolute"`` standardises the plain positions instead.
 The normalisation lives inside the torch module, so :meth:`AxisModel.predict`
 and :meth:`AxisModel.jacobian` are in metres and include it.
 
@@ -35,6 +37,7 @@ import sys
 import time
 import tomllib
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -60,6 +63,62 @@ def load_defaults(path: str | os.PathLike = CONFIG_PATH) -> dict[str, Any]:
     return {**cfg["model"], **cfg["training"]}
 
 
+# --------------------------------------------------------------------------- periodic features
+
+
+@dataclass(frozen=True)
+class PeriodicFeatures:
+    """Position-periodic motor forces as regressors of the fixed linear part ("linear" normalisations).
+
+    A relative-input network cannot know where the axis is, so it cannot learn forces that repeat along
+    the track: cogging (period: the magnet pitch, and its harmonics) and force ripple (the pole-pair period,
+    in proportion to the motor force, i.e. to the acceleration). The closed loop filters such a force into a
+    position error, so each period contributes, for the window samples ``k`` of :meth:`indices`,
+    ``sin(2π r_k / λ)`` and ``cos(2π r_k / λ)`` (``position_m``) or ``a_k sin(2π r_k / λ)`` and
+    ``a_k cos(2π r_k / λ)`` with the reference's backward-difference acceleration ``a_k`` (m/s², ``force_m``),
+    all fitted by least squares together with the FIR part before the MLP is trained.
+    ``taps`` samples every ``stride`` samples back from the newest (those with two older samples), at ``rate_hz``.
+    """
+
+    position_m: tuple[float, ...] = ()
+    force_m: tuple[float, ...] = ()
+    taps: int = 40
+    stride: int = 2
+    rate_hz: float = 400.0
+
+    def __post_init__(self) -> None:
+        if any(not (math.isfinite(p) and p > 0) for p in (*self.position_m, *self.force_m)):
+            raise PrecompError(f"periods must be positive lengths in m, got {self.position_m} and {self.force_m}")
+        if self.taps < 0 or self.stride < 1:
+            raise PrecompError(f"periodic taps must be >= 0 and stride >= 1, got {self.taps} and {self.stride}")
+
+    def indices(self, history: int) -> np.ndarray:
+        """Window columns used, oldest first: every ``stride``-th back from the newest, each >= 2."""
+        idx = history - 1 - self.stride * np.arange(self.taps)
+        return idx[idx >= 2][::-1].copy()
+
+    def count(self, history: int) -> int:
+        """Number of features for windows of ``history`` samples."""
+        return 2 * (len(self.position_m) + len(self.force_m)) * len(self.indices(history))
+
+    def numpy(self, windows_m: np.ndarray) -> np.ndarray:
+        """Features (B × count) of windows (B × history, absolute positions in m), float64."""
+        w = np.asarray(windows_m, dtype=float)
+        idx = self.indices(w.shape[1])
+        r = w[:, idx]
+        feats = []
+        if self.position_m:
+            ph = r[:, None, :] * (2.0 * np.pi / np.asarray(self.position_m))[None, :, None]
+            feats += [np.sin(ph), np.cos(ph)]
+        if self.force_m:
+            acc = (r - 2.0 * w[:, idx - 1] + w[:, idx - 2]) * self.rate_hz**2
+            ph = r[:, None, :] * (2.0 * np.pi / np.asarray(self.force_m))[None, :, None]
+            feats += [acc[:, None, :] * np.sin(ph), acc[:, None, :] * np.cos(ph)]
+        if not feats:
+            return np.empty((len(w), 0))
+        return np.concatenate([f.reshape(len(w), -1) for f in feats], axis=1)
+
+
 # --------------------------------------------------------------------------- network
 
 
@@ -78,7 +137,14 @@ def _net_class() -> Any:
         """MLP with the normalisation as buffers: forward maps windows (B × h, m) to outputs (B, m)."""
 
         def __init__(
-            self, history: int, hidden: Sequence[int], slope: float, relative: bool, linear: bool, position: bool
+            self,
+            history: int,
+            hidden: Sequence[int],
+            slope: float,
+            relative: bool,
+            linear: bool,
+            position: bool,
+            periodic: PeriodicFeatures | None = None,
         ) -> None:
             super().__init__()
             layers: list[nn.Module] = []
@@ -98,6 +164,14 @@ def _net_class() -> Any:
             if linear:  # only then, so that files of the other normalisations keep their state_dict keys
                 self.register_buffer("lin_w", torch.zeros(history))
                 self.register_buffer("lin_b", torch.zeros(()))
+            # position-periodic motor forces in the linear part: buffers only when there are any (old files)
+            self.periodic = periodic if linear and periodic is not None and periodic.count(history) else None
+            if self.periodic is not None:
+                p = self.periodic
+                self.register_buffer("per_idx", torch.as_tensor(p.indices(history), dtype=torch.long))
+                self.register_buffer("per_pos", torch.as_tensor(p.position_m, dtype=torch.float64).reshape(-1))
+                self.register_buffer("per_force", torch.as_tensor(p.force_m, dtype=torch.float64).reshape(-1))
+                self.register_buffer("per_w", torch.zeros(p.count(history)))
 
         def normalise_inputs(self, windows: torch.Tensor) -> torch.Tensor:
             """Network inputs from windows in m."""
@@ -107,11 +181,25 @@ def _net_class() -> Any:
                 windows = torch.cat([rel[:, :-1], windows[:, -1:]], dim=1) if self.position else rel
             return (windows - self.in_offset) / self.in_scale
 
+        def periodic_features(self, windows: torch.Tensor) -> torch.Tensor:
+            """:meth:`PeriodicFeatures.numpy` in torch (B × count) for windows in m."""
+            p, idx = self.periodic, self.per_idx
+            ph = windows[:, idx].unsqueeze(-1) * (2.0 * math.pi / self.per_pos.to(windows.dtype))
+            feats = [torch.sin(ph), torch.cos(ph)]
+            if len(self.per_force):
+                acc = (windows[:, idx] - 2.0 * windows[:, idx - 1] + windows[:, idx - 2]) * p.rate_hz**2
+                phf = windows[:, idx].unsqueeze(-1) * (2.0 * math.pi / self.per_force.to(windows.dtype))
+                feats += [acc.unsqueeze(-1) * torch.sin(phf), acc.unsqueeze(-1) * torch.cos(phf)]
+            return torch.cat([f.transpose(1, 2).reshape(len(windows), -1) for f in feats], dim=1)
+
         def linear_part(self, windows: torch.Tensor) -> torch.Tensor:
-            """The fixed least-squares FIR prediction relative to the newest sample (0 unless linear)."""
+            """The fixed least-squares linear prediction relative to the newest sample (0 unless linear)."""
             if not self.linear:
                 return torch.zeros((), dtype=windows.dtype, device=windows.device)
-            return (windows - windows[:, -1:]) @ self.lin_w + self.lin_b
+            y = (windows - windows[:, -1:]) @ self.lin_w + self.lin_b
+            if self.periodic is not None:
+                y = y + self.periodic_features(windows) @ self.per_w.to(windows.dtype)
+            return y
 
         def forward(self, windows: torch.Tensor) -> torch.Tensor:
             y = self.mlp(self.normalise_inputs(windows))[:, 0] * self.out_scale + self.out_offset
@@ -129,14 +217,15 @@ def AxisNet(  # noqa: N802 - a factory standing in for the lazily built class
     relative: bool = True,
     linear: bool = False,
     position: bool = False,
+    periodic: PeriodicFeatures | None = None,
 ) -> Any:
     """The paper's per-axis MLP (Fig. 4): ``history`` inputs, LeakyReLU hidden layers, one output.
 
     Returns a ``torch.nn.Module``; with the defaults it has 117 322 weights (``linear`` adds a fixed
     FIR predictor as buffers, not trained weights; ``position`` puts the absolute position in the newest
-    input, which is always 0 when relative).
+    input, which is always 0 when relative; ``periodic`` adds position-periodic terms to the fixed linear part).
     """
-    return _net_class()(history, tuple(int(n) for n in hidden), slope, relative, linear, position)
+    return _net_class()(history, tuple(int(n) for n in hidden), slope, relative, linear, position, periodic)
 
 
 def n_weights(net: Any) -> int:
@@ -267,6 +356,10 @@ class AxisModel:
         stats_samples: int | None = None,
         hard_weight_max: float | None = None,
         limited_setpoints: bool | None = None,
+        periodic_position_m: Sequence[float] | None = None,
+        periodic_force_m: Sequence[float] | None = None,
+        periodic_taps: int | None = None,
+        periodic_stride: int | None = None,
         progress: bool = True,
     ) -> None:
         d = load_defaults()
@@ -289,6 +382,10 @@ class AxisModel:
             "max_time_s": max_time_s,
             "stats_samples": stats_samples,
             "hard_weight_max": hard_weight_max,
+            "periodic_position_m": periodic_position_m,
+            "periodic_force_m": periodic_force_m,
+            "periodic_taps": periodic_taps,
+            "periodic_stride": periodic_stride,
         }
         cfg = {k: (d[k] if v is None else v) for k, v in given.items()}
         self.hidden = tuple(int(n) for n in cfg["hidden"])
@@ -309,6 +406,13 @@ class AxisModel:
         self.max_time_s = float(cfg["max_time_s"])
         self.stats_samples = int(cfg["stats_samples"])
         self.hard_weight_max = float(cfg["hard_weight_max"])
+        self.periodic = PeriodicFeatures(
+            tuple(float(p) for p in cfg["periodic_position_m"]),
+            tuple(float(p) for p in cfg["periodic_force_m"]),
+            int(cfg["periodic_taps"]),
+            int(cfg["periodic_stride"]),
+            self.rate_hz,
+        )
         self.limited_setpoints = bool(
             d.get("limited_setpoints", True) if limited_setpoints is None else limited_setpoints
         )
@@ -345,6 +449,10 @@ class AxisModel:
             "seed": self.seed,
             "stats_samples": self.stats_samples,
             "hard_weight_max": self.hard_weight_max,
+            "periodic_position_m": list(self.periodic.position_m),
+            "periodic_force_m": list(self.periodic.force_m),
+            "periodic_taps": self.periodic.taps,
+            "periodic_stride": self.periodic.stride,
         }
 
     def _torch_device(self) -> str:
@@ -366,6 +474,7 @@ class AxisModel:
             relative=self.normalisation in ("relative", "linear", "linear_position"),
             linear=self.normalisation in ("linear", "linear_position"),
             position=self.normalisation == "linear_position",
+            periodic=self.periodic,
         )
 
     # ---- fitting
@@ -449,10 +558,12 @@ class AxisModel:
             w = w - w[:, -1:]
             y = y - train.seq[train.starts[pick] + self.history - 1]
         if net.linear:
-            lin_w, lin_b = _least_squares_fir(train, self.history)
+            lin_w, lin_b, per_w = _least_squares_linear(train, self.history, net.periodic)
             net.lin_w.copy_(torch.as_tensor(lin_w))
             net.lin_b.fill_(lin_b)
-            y = y - (w @ lin_w + lin_b)
+            if net.periodic is not None:
+                net.per_w.copy_(torch.as_tensor(per_w))
+            y = y - _linear_predict_windows(net, train.window_view()[train.starts[pick]])
         if net.relative and net.position:
             w[:, -1] = newest
         in_offset, in_scale = w.mean(axis=0), w.std(axis=0)
@@ -468,7 +579,7 @@ class AxisModel:
         if net.relative:
             y = y - s.seq[s.starts + self.history - 1]
         if net.linear:
-            y = y - _fir_predict(s, net.lin_w.cpu().numpy().astype(float), float(net.lin_b))
+            y = y - _linear_predict(s, _linear_coef(net), net.periodic)
         return ((y - float(net.out_offset)) / float(net.out_scale)).astype(np.float32)
 
     def _train(self, net: Any, train: _Samples, val: _Samples, device: str) -> dict[str, Any]:
@@ -629,7 +740,8 @@ class AxisModel:
         """The network as float64 NumPy arrays, for evaluation without torch (see :func:`numpy_forward`).
 
         ``layers``: [(W (n_out × n_in), b (n_out,)), ...]; ``slope``; ``relative``; ``lin_w`` (history,) and
-        ``lin_b`` of the linear part (None / 0 unless normalisation "linear"); ``in_offset``/``in_scale``
+        ``lin_b`` of the linear part (None / 0 unless normalisation "linear"); ``periodic`` (a
+        :class:`PeriodicFeatures` or None) and ``per_w`` (its weights or None); ``in_offset``/``in_scale``
         (history,), ``out_offset``/``out_scale`` (floats); ``history``; ``lag``.
         """
         net = self._inference_net()
@@ -641,6 +753,8 @@ class AxisModel:
             "position": bool(net.position),
             "lin_w": net.lin_w.numpy().copy() if net.linear else None,
             "lin_b": float(net.lin_b) if net.linear else 0.0,
+            "periodic": net.periodic,
+            "per_w": net.per_w.numpy().copy() if net.periodic is not None else None,
             "in_offset": net.in_offset.numpy().copy(),
             "in_scale": net.in_scale.numpy().copy(),
             "out_offset": float(net.out_offset),
@@ -694,7 +808,8 @@ class AxisModel:
             raise PrecompError(f"{source}: not a precomp ANN model")
         if int(state.get("version", 0)) > FILE_VERSION:
             raise PrecompError(f"{source}: model file version {state['version']} is newer than this precomp")
-        cfg = dict(state["config"])
+        # files written before the periodic features had none: keep them so, whatever ann.toml now says
+        cfg = {"periodic_position_m": [], "periodic_force_m": [], **state["config"]}
         model = cls(device=device, progress=False, **cfg)
         meta = dict(state.get("meta", {}))
         if machine is not None:
@@ -724,41 +839,67 @@ def numpy_forward(weights: dict[str, Any], windows_m: np.ndarray) -> np.ndarray:
     y = (x @ w_out.T + b_out)[:, 0] * weights["out_scale"] + weights["out_offset"]
     if weights.get("lin_w") is not None:
         y = y + rel @ weights["lin_w"] + weights["lin_b"]
+    if weights.get("per_w") is not None:
+        y = y + weights["periodic"].numpy(w) @ weights["per_w"]
     return y + w[:, -1] if weights["relative"] else y
 
 
-def _least_squares_fir(s: _Samples, history: int, ridge: float = 1e-9, chunk: int = 65536) -> tuple[np.ndarray, float]:
-    """Least-squares FIR predictor of ``target - newest`` from ``window - newest`` over all windows of ``s``.
+def _linear_regressors(w: np.ndarray, periodic: PeriodicFeatures | None) -> np.ndarray:
+    """Regressors of the fixed linear part for windows (B × history, m): window - newest, 1, periodic features."""
+    cols = [w - w[:, -1:], np.ones((len(w), 1))]
+    if periodic is not None:
+        cols.append(periodic.numpy(w))
+    return np.concatenate(cols, axis=1)
 
-    Normal equations accumulated in chunks (memory: one chunk of windows); ``ridge`` is relative to the
-    mean diagonal, enough to keep the 201 × 201 system well posed where inputs are collinear.
-    Returns the weights (history,) and the intercept (m).
+
+def _least_squares_linear(
+    s: _Samples, history: int, periodic: PeriodicFeatures | None = None, ridge: float = 1e-9, chunk: int = 65536
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """Least-squares linear predictor of ``target - newest`` over all windows of ``s``.
+
+    Regressors: the FIR part ``window - newest`` and an intercept, plus ``periodic``'s features.
+    Normal equations accumulated in chunks (memory: one chunk of windows); ``ridge`` is relative to each
+    regressor's own sum of squares, enough to keep the system well posed where inputs are collinear.
+    Returns the FIR weights (history,), the intercept (m) and the periodic weights (count,).
     """
     view = s.window_view()
-    gram = np.zeros((history + 1, history + 1))
-    rhs = np.zeros(history + 1)
+    n = history + 1 + (periodic.count(history) if periodic is not None else 0)
+    gram = np.zeros((n, n))
+    rhs = np.zeros(n)
     for a in range(0, len(s), chunk):
-        st = s.starts[a : a + chunk]
-        w = view[st]
-        x = np.empty((len(st), history + 1))
-        x[:, :history] = w - w[:, -1:]
-        x[:, history] = 1.0
+        w = view[s.starts[a : a + chunk]]
+        x = _linear_regressors(w, periodic)
         y = s.target[a : a + chunk] - w[:, -1]
         gram += x.T @ x
         rhs += x.T @ y
-    gram[np.diag_indices_from(gram)] += ridge * np.trace(gram) / len(gram)
-    coef = np.linalg.solve(gram, rhs)
-    return coef[:history], float(coef[history])
+    # columns scaled to unit diagonal first: the regressors span decades (µm offsets, m/s² x sin)
+    scale = np.sqrt(np.maximum(np.diag(gram), 1e-300))
+    gram_s = gram / np.outer(scale, scale)
+    gram_s[np.diag_indices_from(gram_s)] += ridge
+    coef = np.linalg.solve(gram_s, rhs / scale) / scale
+    return coef[:history], float(coef[history]), coef[history + 1 :]
 
 
-def _fir_predict(s: _Samples, lin_w: np.ndarray, lin_b: float, chunk: int = 65536) -> np.ndarray:
-    """The FIR part ``lin_w · (window - newest) + lin_b`` (m) for every window of ``s``."""
+def _linear_predict(s: _Samples, coef: np.ndarray, periodic: PeriodicFeatures | None, chunk: int = 65536) -> np.ndarray:
+    """The fixed linear part (m, relative to the newest sample) for every window of ``s``; ``coef`` as regressors."""
     view = s.window_view()
     out = np.empty(len(s))
     for a in range(0, len(s), chunk):
-        w = view[s.starts[a : a + chunk]]
-        out[a : a + chunk] = (w - w[:, -1:]) @ lin_w + lin_b
+        out[a : a + chunk] = _linear_regressors(view[s.starts[a : a + chunk]], periodic) @ coef
     return out
+
+
+def _linear_coef(net: Any) -> np.ndarray:
+    """The linear part's weights as stored (float32 buffers) in :func:`_linear_regressors` order, float64."""
+    parts = [net.lin_w.cpu().numpy().astype(float), [float(net.lin_b)]]
+    if net.periodic is not None:
+        parts.append(net.per_w.cpu().numpy().astype(float))
+    return np.concatenate(parts)
+
+
+def _linear_predict_windows(net: Any, w: np.ndarray) -> np.ndarray:
+    """The net's fixed linear part (m, relative to the newest sample) for windows (B × history, m)."""
+    return _linear_regressors(w, net.periodic) @ _linear_coef(net)
 
 
 def band_to_dense(band: np.ndarray, lag: int = 1) -> np.ndarray:
