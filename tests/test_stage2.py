@@ -193,6 +193,27 @@ def test_limits_of_the_machine_hold_strictly(fir, corner):
     assert res.cost_final < 0.1 * res.cost_initial
 
 
+def test_output_bounds_give_way_where_the_initial_guess_exceeds_them(fir, corner):
+    """relax_output_bounds: |Δ²γ| ≤ max(a_max, (1 + margin) × the initial guess's own) per sample, a looser
+    problem than the plain a_max bound (convex with the linear FIR model, so its optimum is no worse)."""
+    target, alpha = corner
+    a_max, dt = 0.2, 1 / 400
+    acc0 = np.abs(np.diff(predict((fir, fir), target), 2, axis=0)) / dt**2
+    assert acc0.max() > 2 * a_max  # the start's output breaks a_max at the corner
+    res = {}
+    for relax in (False, True):
+        cfg = small_config(relax_output_bounds=relax, relax_output_margin=1.0)
+        res[relax] = solve_stage2(
+            (fir, fir), target, target.copy(), alpha, TOL, a_max, 0.5, LIMITS, config=cfg, lower_bound=False
+        )
+    loose = res[True]
+    assert loose.improved and loose.success, loose.message
+    acc = np.abs(np.diff(loose.gamma, 2, axis=0)) / dt**2
+    assert np.all(acc <= np.maximum(a_max, 2.0 * acc0) * (1 + 1e-6) + 1e-6)
+    assert acc.max() > a_max * 1.01  # it uses the room
+    assert loose.objective_final <= res[False].objective_final * (1 + 1e-3)
+
+
 def test_initial_guess_outside_the_limits_is_flagged(fir, corner):
     """If nothing better that is within limits is found, the answer says so instead of pretending."""
     target, alpha = corner

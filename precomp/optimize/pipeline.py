@@ -198,15 +198,17 @@ def optimize_contour(
     s2 = solve_stage2(anns, target, r0, alpha, tol_m, a_max, v_max, limits, rate_hz, progress=on_iter, contours=contour)
     t2 = time.perf_counter()
     ref = Trajectory(s2.r, rate_hz=rate_hz, meta={"method": "precomp optimize", "contour": contour.name})
+    remarks: list[str] = []
     if not s2.success:
         notes.append(f"stage 2: {s2.message}")
         ref = Trajectory(r0, rate_hz=rate_hz, meta={"method": "precomp optimize (stage 1 only)"})
+    elif not s2.improved:  # stage 1's reference, within the limits: say so, it is not an error
+        remarks.append(f"stage 2: {s2.message}")
     violations = check_limits(ref, limits)
     if violations:
         raise PrecompError(f"{contour.name}: no trajectory within the machine's limits ({violations[0].describe()})")
     gamma = s2.gamma if s2.success else np.column_stack([anns[a].predict(ref.r[:, a]) for a in range(2)])
     predicted = l1_l2_linf(Trajectory(gamma, rate_hz=rate_hz), contour)
-    remarks: list[str] = []
     plain = baseline_if_predicted_better(contour, ref, predicted, anns, limits)
     if plain is not None:
         remarks.append(

@@ -95,6 +95,8 @@ class Stage2Config:
     limit_margin: float
     workspace_margin_m: float
     output_bound_slack_um: float
+    relax_output_bounds: bool
+    relax_output_margin: float
     stall_iterations: int
     stall_rtol: float
     stall_feasibility_um: float
@@ -593,9 +595,13 @@ def _solve_window(
         nfix = min(s, 2)
         var = np.concatenate([-np.ones(nfix, dtype=int), i_e + a * L + ar])
         base = np.concatenate([gamma_fixed[s - nfix : s, a] * UM, tgt_um[s:e, a]])
+        now = np.concatenate([gamma_fixed[s - nfix : s, a], gamma_fixed[s:e, a]]) * UM  # the warm start's outputs
         for order, bound in ((1, pb.v_out[a] * dt), (2, pb.a_out[a] * dt * dt)):
             A, c = _difference_rows(var, base, order, nx)
-            lin.add(A, c, -bound * UM, bound * UM)
+            b = np.full(A.shape[0], bound * UM)
+            if cfg.relax_output_bounds and A.shape[0] == len(now) - order:  # every row has a variable
+                b = np.maximum(b, (1.0 + cfg.relax_output_margin) * np.abs(np.diff(now, order)))
+            lin.add(A, c, -b, b)
         # input r = r_base + δr: machine velocity/acceleration, rest padding at the very start/end
         if s == 0:
             var = np.concatenate([[i_dr + a * L], i_dr + a * L + ar])
