@@ -231,8 +231,10 @@ def test_initial_guess_outside_the_limits_is_flagged(fir, corner):
 def test_windows_agree_with_the_full_horizon(fir):
     # a sharp corner at speed: the output bounds make it unreachable, so the optimum has a real cost
     target, alpha = toy.corner_target(side_m=0.006, speed_m_s=0.03, radius_m=1e-5, dwell_s=0.1)
-    # smooth_weight 0: with it, each window penalises its change to its own warm start (a different problem)
-    full = _run((fir, fir), target, alpha, smooth_weight=0.0)
+    # smooth_weight 0: with it, each window penalises its change to its own warm start (a different problem);
+    # plain output bounds: relaxed ones follow each window's own warm start too
+    plain = {"smooth_weight": 0.0, "relax_output_bounds": False}
+    full = _run((fir, fir), target, alpha, **plain)
     win = _run(
         (fir, fir),
         target,
@@ -240,7 +242,7 @@ def test_windows_agree_with_the_full_horizon(fir):
         full_horizon_max_samples=100,
         window_samples=120,
         overlap_samples=60,
-        smooth_weight=0.0,
+        **plain,
     )
     assert win.windows >= 3 and full.windows == 1
     assert win.success and full.success

@@ -155,7 +155,8 @@ class Stage2Result:
     """Stage 2's answer. Positions in m, costs in m² (Σ‖γ − Ξ̄‖², eq. 10a), slack in m.
 
     ``objective_*`` = cost + ``penalty_m`` × slack sum (the penalised problem that is solved);
-    ``lower_bound`` is the output-only QP's optimum of that objective (NaN when not computed).
+    ``lower_bound`` is the output-only QP's optimum of that objective (NaN when not computed; with
+    ``relax_output_bounds`` the QP bounds γ per axis by the loosest of the relaxed bounds).
     ``deviation`` is each predicted output's distance to the target (the contour when given,
     else the polyline through Ξ̄). ``success`` is True when ``r`` passes the machine's limits
     strictly; ``improved`` when it beats the initial guess (otherwise r is the initial guess).
@@ -1006,8 +1007,13 @@ def _solve(
     if lower_bound:
         from precomp.optimize.qp import solve_output_qp
 
+        v_lb, a_lb = v_out, a_out
+        if cfg.relax_output_bounds:  # per axis the loosest relaxed bound: still below the relaxed problem's optimum
+            grow = 1.0 + cfg.relax_output_margin
+            v_lb = np.maximum(v_out, grow * np.abs(np.diff(gamma0, 1, axis=0)).max(axis=0) * rate_hz)
+            a_lb = np.maximum(a_out, grow * np.abs(np.diff(gamma0, 2, axis=0)).max(axis=0) * rate_hz**2)
         try:
-            lb = solve_output_qp(tgt, al, tol, v_out, a_out, limits.position_m, rate_hz, cfg.penalty_per_um).objective
+            lb = solve_output_qp(tgt, al, tol, v_lb, a_lb, limits.position_m, rate_hz, cfg.penalty_per_um).objective
         except PrecompError:  # the bound is a diagnostic: a solver that does not converge must not stop stage 2
             lb = math.nan
 
