@@ -8,7 +8,9 @@ sequence models (the ANNs of eq. 4), and the problem is
     s.t. γ = f(r),
          |n_i · (γ_i − Ξ̄_i)| ≤ μ_i + σ_i,  σ ≥ 0     (tolerance as an exact L1 penalty;
                                                      optionally the tangential part too at the ends)
-         γ in the workspace, |∂γ| ≤ v_max, |∂²γ| ≤ a_max  (per axis, finite differences)
+         γ in the workspace, |∂γ| ≤ v_max, |∂²γ| ≤ a_max  (per axis, finite differences; with
+                                                     relax_output_bounds, where the initial guess's γ
+                                                     exceeds them, that value × (1 + margin) instead)
          r within the machine's limits (position, velocity, acceleration, with rest
          before the first and after the last sample, as :func:`precomp.trajectory.check_limits`).
 
@@ -16,7 +18,8 @@ How it is solved (Gauss-Newton interior point): γ is lifted to variables, so th
 quadratic with a constant Hessian, and the only nonlinear constraint is γ = f(r). The
 models are LeakyReLU networks, piecewise linear, so that constraint's second derivative
 vanishes and the Hessian of the Lagrangian is constant: IPOPT gets it as such
-(``hessian_constant``). f and its banded Jacobian are evaluated batched in numpy/torch and
+(``hessian_constant``); the periodic terms of the ANNs' linear part (cogging, force ripple:
+µm-sized sines of r) curve it slightly, which this Gauss-Newton Hessian neglects. f and its banded Jacobian are evaluated batched in numpy/torch and
 passed to IPOPT through ``casadi.Callback`` objects (writing the network natively in CasADi
 makes every iteration take about a minute). Internally every variable is in µm and relative
 to the current guess (δr = r − r_guess, e = γ − Ξ̄), which keeps IPOPT well scaled.
