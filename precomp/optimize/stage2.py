@@ -19,9 +19,10 @@ quadratic with a constant Hessian, and the only nonlinear constraint is γ = f(r
 models are LeakyReLU networks, piecewise linear, so that constraint's second derivative
 vanishes and the Hessian of the Lagrangian is constant: IPOPT gets it as such
 (``hessian_constant``); the periodic terms of the ANNs' linear part (cogging, force ripple:
-µm-sized sines of r) curve it slightly, which this Gauss-Newton Hessian neglects. f and its banded Jacobian are evaluated batched in numpy/torch and
-passed to IPOPT through ``casadi.Callback`` objects (writing the network natively in CasADi
-makes every iteration take about a minute). Internally every variable is in µm and relative
+µm-sized sines of r) curve it slightly, which this Gauss-Newton Hessian neglects. f and its
+banded Jacobian are evaluated batched in numpy/torch and passed to IPOPT through
+``casadi.Callback`` objects (writing the network natively in CasADi makes every iteration take
+about a minute). Internally every variable is in µm and relative
 to the current guess (δr = r − r_guess, e = γ − Ξ̄), which keeps IPOPT well scaled.
 
 Long parts are solved in overlapping windows (a receding horizon with a long preview, see
