@@ -202,15 +202,16 @@ def test_output_bounds_give_way_where_the_initial_guess_exceeds_them(fir, corner
     assert acc0.max() > 2 * a_max  # the start's output breaks a_max at the corner
     res = {}
     for relax in (False, True):
-        cfg = small_config(relax_output_bounds=relax, relax_output_margin=1.0)
+        cfg = small_config(relax_output_bounds=relax, relax_output_margin=1.0, output_bound_slack_um=1e-3)
         res[relax] = solve_stage2(
             (fir, fir), target, target.copy(), alpha, TOL, a_max, 0.5, LIMITS, config=cfg, lower_bound=False
         )
     loose = res[True]
     assert loose.improved and loose.success, loose.message
     acc = np.abs(np.diff(loose.gamma, 2, axis=0)) / dt**2
-    assert np.all(acc <= np.maximum(a_max, 2.0 * acc0) * (1 + 1e-6) + 1e-6)
-    assert acc.max() > a_max * 1.01  # it uses the room
+    slack = cfg.output_bound_slack_um * 1e-6 / dt**2  # what an admissible best iterate may exceed them by, m/s²
+    assert np.all(acc <= np.maximum(a_max, 2.0 * acc0) * (1 + 1e-6) + slack)
+    assert acc.max() > a_max * 1.01 + slack  # it uses the room
     assert loose.objective_final <= res[False].objective_final * (1 + 1e-3)
 
 
