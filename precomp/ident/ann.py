@@ -551,7 +551,7 @@ class AxisModel:
         rng = np.random.default_rng(self.seed)
         n = min(len(train), self.stats_samples)
         pick = np.sort(rng.choice(len(train), size=n, replace=False)) if n < len(train) else np.arange(len(train))
-        w = train.window_view()[train.starts[pick]]
+        w = windows_m = train.window_view()[train.starts[pick]]
         y = train.target[pick]
         newest = w[:, -1].copy()
         if net.relative:
@@ -563,7 +563,7 @@ class AxisModel:
             net.lin_b.fill_(lin_b)
             if net.periodic is not None:
                 net.per_w.copy_(torch.as_tensor(per_w))
-            y = y - _linear_predict_windows(net, train.window_view()[train.starts[pick]])
+            y = y - _linear_regressors(windows_m, net.periodic) @ _linear_coef(net)
         if net.relative and net.position:
             w[:, -1] = newest
         in_offset, in_scale = w.mean(axis=0), w.std(axis=0)
@@ -579,7 +579,7 @@ class AxisModel:
         if net.relative:
             y = y - s.seq[s.starts + self.history - 1]
         if net.linear:
-            y = y - _linear_predict(s, _linear_coef(net), net.periodic)
+            y = y - _linear_predict(net, s)
         return ((y - float(net.out_offset)) / float(net.out_scale)).astype(np.float32)
 
     def _train(self, net: Any, train: _Samples, val: _Samples, device: str) -> dict[str, Any]:
@@ -880,15 +880,6 @@ def _least_squares_linear(
     return coef[:history], float(coef[history]), coef[history + 1 :]
 
 
-def _linear_predict(s: _Samples, coef: np.ndarray, periodic: PeriodicFeatures | None, chunk: int = 65536) -> np.ndarray:
-    """The fixed linear part (m, relative to the newest sample) for every window of ``s``; ``coef`` as regressors."""
-    view = s.window_view()
-    out = np.empty(len(s))
-    for a in range(0, len(s), chunk):
-        out[a : a + chunk] = _linear_regressors(view[s.starts[a : a + chunk]], periodic) @ coef
-    return out
-
-
 def _linear_coef(net: Any) -> np.ndarray:
     """The linear part's weights as stored (float32 buffers) in :func:`_linear_regressors` order, float64."""
     parts = [net.lin_w.cpu().numpy().astype(float), [float(net.lin_b)]]
@@ -897,9 +888,13 @@ def _linear_coef(net: Any) -> np.ndarray:
     return np.concatenate(parts)
 
 
-def _linear_predict_windows(net: Any, w: np.ndarray) -> np.ndarray:
-    """The net's fixed linear part (m, relative to the newest sample) for windows (B × history, m)."""
-    return _linear_regressors(w, net.periodic) @ _linear_coef(net)
+def _linear_predict(net: Any, s: _Samples, chunk: int = 65536) -> np.ndarray:
+    """The net's fixed linear part (m, relative to the newest sample) for every window of ``s``, in chunks."""
+    view, coef = s.window_view(), _linear_coef(net)
+    out = np.empty(len(s))
+    for a in range(0, len(s), chunk):
+        out[a : a + chunk] = _linear_regressors(view[s.starts[a : a + chunk]], net.periodic) @ coef
+    return out
 
 
 def band_to_dense(band: np.ndarray, lag: int = 1) -> np.ndarray:

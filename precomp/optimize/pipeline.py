@@ -153,10 +153,12 @@ def baseline_if_predicted_better(
     baseline against 8.9 µm optimized; measured 3.6 and 9.6 µm). precomp then returns the baseline rather than
     a reference it predicts to be worse. Only a baseline within the machine's ``limits`` is considered.
     """
+    from precomp.optimize.stage2 import predict
+
     plain = baseline(contour, (len(ref.r) - 1) / ref.rate_hz, ref.rate_hz)
     if len(plain.r) != len(ref.r) or check_limits(plain, limits):
         return None
-    gamma = np.column_stack([anns[a].predict(plain.r[:, a]) for a in range(2)])
+    gamma = predict(anns, plain.r)
     metrics = l1_l2_linf(Trajectory(gamma, rate_hz=ref.rate_hz), contour)
     if metrics.l2_m >= predicted.l2_m:
         return None
@@ -176,7 +178,7 @@ def optimize_contour(
 ) -> ContourResult:
     """Stage 1 then stage 2 for one contour; the returned reference passes ``limits`` (else PrecompError)."""
     from precomp.optimize.stage1 import Stage1Error, solve_stage1
-    from precomp.optimize.stage2 import solve_stage2
+    from precomp.optimize.stage2 import predict, solve_stage2
 
     notes: list[str] = []
     t0 = time.perf_counter()
@@ -207,7 +209,7 @@ def optimize_contour(
     violations = check_limits(ref, limits)
     if violations:
         raise PrecompError(f"{contour.name}: no trajectory within the machine's limits ({violations[0].describe()})")
-    gamma = s2.gamma if s2.success else np.column_stack([anns[a].predict(ref.r[:, a]) for a in range(2)])
+    gamma = s2.gamma if s2.success else predict(anns, ref.r)
     predicted = l1_l2_linf(Trajectory(gamma, rate_hz=rate_hz), contour)
     plain = baseline_if_predicted_better(contour, ref, predicted, anns, limits)
     if plain is not None:

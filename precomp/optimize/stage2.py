@@ -603,9 +603,8 @@ def _solve_window(
         now = np.concatenate([gamma_fixed[s - nfix : s, a], gamma_fixed[s:e, a]]) * UM  # the warm start's outputs
         for order, bound in ((1, pb.v_out[a] * dt), (2, pb.a_out[a] * dt * dt)):
             A, c = _difference_rows(var, base, order, nx)
-            b = np.full(A.shape[0], bound * UM)
-            if cfg.relax_output_bounds and A.shape[0] == len(now) - order:  # every row has a variable
-                b = np.maximum(b, (1.0 + cfg.relax_output_margin) * np.abs(np.diff(now, order)))
+            every_row = A.shape[0] == len(now) - order  # no row dropped (always, with at most 2 fixed samples)
+            b = _output_bound(now, order, bound * UM, cfg) if every_row else np.full(A.shape[0], bound * UM)
             lin.add(A, c, -b, b)
         # input r = r_base + δr: machine velocity/acceleration, rest padding at the very start/end
         if s == 0:
@@ -752,6 +751,18 @@ def _solve_window(
     best_x = final if (r_ok and out_excess <= allowed and val <= track.value) else track.x
     r_win = wm.base_r + best_x[:i_e].reshape(2, L).T / UM
     return r_win, status, iters
+
+
+def _output_bound(values: np.ndarray, order: int, bound: float, cfg: Stage2Config) -> np.ndarray:
+    """Per row, the bound on |Δ^order γ| (units of ``bound``) for a sequence whose current outputs are ``values``.
+
+    ``bound`` (v_max·dt or a_max·dt²), or with ``relax_output_bounds`` where the current outputs already exceed
+    it their own |Δ^order| × (1 + ``relax_output_margin``).
+    """
+    b = np.full(len(values) - order, bound)
+    if cfg.relax_output_bounds:
+        b = np.maximum(b, (1.0 + cfg.relax_output_margin) * np.abs(np.diff(values, order)))
+    return b
 
 
 def _roughness(L: int, nx: int, i_dr: int, weight: float) -> Any:
@@ -1011,11 +1022,12 @@ def _solve(
     if lower_bound:
         from precomp.optimize.qp import solve_output_qp
 
-        v_lb, a_lb = v_out, a_out
-        if cfg.relax_output_bounds:  # per axis the loosest relaxed bound: still below the relaxed problem's optimum
-            grow = 1.0 + cfg.relax_output_margin
-            v_lb = np.maximum(v_out, grow * np.abs(np.diff(gamma0, 1, axis=0)).max(axis=0) * rate_hz)
-            a_lb = np.maximum(a_out, grow * np.abs(np.diff(gamma0, 2, axis=0)).max(axis=0) * rate_hz**2)
+        def loosest(bnd: np.ndarray, order: int) -> np.ndarray:
+            """Per axis the loosest (relaxed) output bound, m/s^order: below the relaxed problem's optimum."""
+            per_row = [_output_bound(gamma0[:, a], order, bnd[a] / rate_hz**order, cfg) for a in range(2)]
+            return np.array([b.max() for b in per_row]) * rate_hz**order
+
+        v_lb, a_lb = loosest(v_out, 1), loosest(a_out, 2)
         try:
             lb = solve_output_qp(tgt, al, tol, v_lb, a_lb, limits.position_m, rate_hz, cfg.penalty_per_um).objective
         except PrecompError:  # the bound is a diagnostic: a solver that does not converge must not stop stage 2
