@@ -305,11 +305,15 @@ def shapes(
             centre = np.asarray(info["centre_m"])
             if sharp_kind == "contour":
                 path = random_contour(rng, centre, info["radius_m"], sc)
+            elif sharp_kind == "rectilinear":
+                path = rectilinear_contour(rng, centre, info["radius_m"], sc)
             elif sharp_kind == "polygon":
                 path = _polygon(*_sharp_polygon_args(rng, path, info))
                 info["fillet_m"] = 0.0
             else:
-                raise PrecompError(f"excite.toml: unknown sharp shape kind {sharp_kind!r} (polygon, contour)")
+                raise PrecompError(
+                    f"excite.toml: unknown sharp shape kind {sharp_kind!r} (polygon, contour, rectilinear)"
+                )
             info.update(kind=f"sharp_{sharp_kind}", speed_m_s=round(speed, 6))
         if np.any(path[0] != b.p):
             move = _ruckig(
@@ -335,7 +339,7 @@ def shapes(
     return out
 
 
-SHARP_KINDS = ("sharp_polygon", "sharp_contour")
+SHARP_KINDS = ("sharp_polygon", "sharp_contour", "sharp_rectilinear")
 
 
 def random_contour(
@@ -355,6 +359,57 @@ def random_contour(
     verts = centre + rad[:, None] * np.column_stack([np.cos(ang), np.sin(ang)])
     if rng.random() < 0.5:
         verts = verts[::-1]
+    return _round_corners(rng, verts, sc)
+
+
+def rectilinear_contour(
+    rng: np.random.Generator, centre: np.ndarray, radius: float, sc: dict[str, Any] | None = None
+) -> np.ndarray:
+    """A random closed contour with axis-parallel edges only (polyline, m, last point = first), within ``radius``.
+
+    A "skyline" polygon (columns of random widths and heights on a common base, turned by a multiple of 90°):
+    at each corner one axis stops and the other starts from rest, as at the corners of most letters and
+    machined parts, where static friction and the velocity step from standstill meet. Corners are sharp or
+    filleted as in :func:`random_contour`.
+    """
+    sc = sc if sc is not None else load_config()["shapes"]
+    columns = int(rng.integers(sc["rectilinear_columns"][0], sc["rectilinear_columns"][1] + 1))
+    half = radius / math.sqrt(2.0)  # the bounding square's corners lie on the circumcircle
+    xs = np.sort(rng.uniform(-half, half, columns - 1))
+    xs = np.concatenate([[-half], xs, [half]])
+    heights = rng.uniform(sc["contour_inner_ratio"], 1.0, columns) * 2 * half - half
+    verts = [np.array([-half, -half])]
+    for k in range(columns):
+        verts += [np.array([xs[k], heights[k]]), np.array([xs[k + 1], heights[k]])]
+    verts.append(np.array([half, -half]))
+    v = np.array(verts)
+    # drop repeated points (coincident column edges); collinear ones go in _drop_collinear
+    keep = np.concatenate([[True], np.hypot(*np.diff(v, axis=0).T) > 1e-9])
+    v = v[keep]
+    quarter = int(rng.integers(4))
+    rot = np.array([[0.0, -1.0], [1.0, 0.0]])
+    v = v @ np.linalg.matrix_power(rot, quarter).T + centre
+    if rng.random() < 0.5:
+        v = v[::-1]
+    return _round_corners(rng, _drop_collinear(v), sc)
+
+
+def _drop_collinear(verts: np.ndarray) -> np.ndarray:
+    """The closed polygon ``verts`` (first point not repeated) without vertices where the path goes straight on."""
+    prev, nxt = np.roll(verts, 1, axis=0), np.roll(verts, -1, axis=0)
+    u_in, u_out = verts - prev, nxt - verts
+    cross = u_in[:, 0] * u_out[:, 1] - u_in[:, 1] * u_out[:, 0]
+    scale = np.hypot(*u_in.T) * np.hypot(*u_out.T)
+    return verts[np.abs(cross) > 1e-9 * scale]
+
+
+def _round_corners(rng: np.random.Generator, verts: np.ndarray, sc: dict[str, Any]) -> np.ndarray:
+    """Close the polygon ``verts`` (m) from its first edge's midpoint, each corner sharp or filleted at random.
+
+    A corner stays sharp with probability ``contour_sharp_corner_fraction``; otherwise its fillet radius is drawn
+    log-uniformly from ``contour_fillet_m`` (m) and capped so that the fillet takes at most 45 % of either edge.
+    """
+    n = len(verts)
     pts = [(verts[0] + verts[1]) / 2]
     for i in range(1, n + 1):
         prev, v, nxt = verts[i - 1], verts[i % n], verts[(i + 1) % n]

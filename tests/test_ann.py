@@ -240,7 +240,7 @@ def test_numpy_weights_reproduce_the_torch_model(trained: ann.AxisModel, runs: l
     got = ann.numpy_forward(trained.numpy_weights(), w)
     np.testing.assert_allclose(got, trained.predict_windows(w), rtol=0, atol=1e-12)
     assert trained.numpy_weights()["per_w"] is not None  # the periodic features, in torch and in NumPy
-    for norm in ("relative", "absolute", "linear_position"):
+    for norm in ("relative", "absolute", "linear_position", "increments"):
         m = ann.AxisModel(epochs=1, seed=0, normalisation=norm, **SMALL).fit(runs[:3], "x")
         np.testing.assert_allclose(ann.numpy_forward(m.numpy_weights(), w), m.predict_windows(w), rtol=0, atol=1e-12)
 
@@ -256,13 +256,27 @@ def test_linear_position_sees_where_the_window_is(runs: list[Run]):
         ("linear", [0.004, 0.002], 0.024, True),  # 24 mm: 6 and 12 periods of cogging, 1 of the ripple
         ("linear", [0.004, 0.002], 0.01, False),
         ("linear_position", [], 0.024, False),
+        ("increments", [], 0.01, True),
     )
     for norm, periods, shift, invariant in cases:
         opts = {**SMALL, "periodic_position_m": periods, "periodic_force_m": [0.024] if periods else []}
         m = ann.AxisModel(epochs=1, seed=0, normalisation=norm, **opts).fit(runs[:3], "x")
         moved = m.predict_windows(w + shift) - shift
         assert np.allclose(moved, m.predict_windows(w), rtol=0, atol=1e-12) == invariant, (norm, periods, shift)
-    assert m.net_.position and float(m.net_.in_scale[-1]) > 1e-3  # standardised by the spread of positions
+        if norm == "linear_position":
+            assert m.net_.position and float(m.net_.in_scale[-1]) > 1e-3  # standardised by the spread of positions
+
+
+def test_increments_feed_the_mlp_the_sample_to_sample_steps(runs: list[Run]):
+    """ "increments": the MLP's inputs are the window's differences (standardised), its last input a constant 0."""
+    import torch
+
+    m = ann.AxisModel(epochs=1, seed=0, normalisation="increments", **SMALL).fit(runs[:3], "x")
+    w = ann.windows(_reference(300, 5), m.history, 1)[100:110]
+    net = m._inference_net()
+    x = net.normalise_inputs(torch.from_numpy(w.copy())).numpy()
+    np.testing.assert_allclose(x[:, :-1] * net.in_scale.numpy()[:-1] + net.in_offset.numpy()[:-1], np.diff(w, axis=1))
+    assert np.all(x[:, -1] == 0.0) and m.net_.linear
 
 
 def test_files_without_periodic_features_load_as_they_were(runs: list[Run]):
@@ -365,7 +379,7 @@ def test_cli_train_writes_models_and_metadata(tmp_path, capsys):
     assert sorted(p.name for p in out.iterdir()) == ["ann_x.pt", "ann_y.pt", "metadata.json"]
     md = read_metadata(out / "metadata.json")
     assert md["preset_hash"] == meta["preset_hash"] and md["history"] == 200 and md["rate_hz"] == 400.0
-    assert md["normalisation"] == "linear" and len(md["dataset_hash"]) == 64
+    assert md["normalisation"] == ann.load_defaults()["normalisation"] and len(md["dataset_hash"]) == 64
     assert set(md["axes"]) == {"x", "y"} and md["axes"]["y"]["validation"]["std_um"] > 0
     text = capsys.readouterr().out
     assert "x: ann_x.pt" in text and "validation error" in text

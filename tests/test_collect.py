@@ -18,7 +18,7 @@ import pytest
 
 from precomp.collect import collect, make_plan
 from precomp.errors import PrecompError
-from precomp.excite import default_limits, load_config, random_trajectory, shapes
+from precomp.excite import SHARP_KINDS, default_limits, load_config, random_trajectory, rectilinear_contour, shapes
 from precomp.logs import Run, read_run, setpoints
 from precomp.machine.base import Machine
 from precomp.machine.presets import DEFAULT_PRESET, load_preset
@@ -101,7 +101,7 @@ def test_only_sharp_shapes_exceed_the_acceleration_limit() -> None:
         assert np.all(traj.r >= limits.position_m[:, 0] + margin - 1e-12)
         assert np.all(traj.r <= limits.position_m[:, 1] - margin + 1e-12)
         if kinds:
-            assert any(d["kind"] in ("sharp_polygon", "sharp_contour") for d in traj.meta["shapes"])
+            assert any(d["kind"] in SHARP_KINDS for d in traj.meta["shapes"])
 
 
 def test_excitation_is_deterministic_for_a_seed() -> None:
@@ -123,9 +123,24 @@ def test_excitation_is_varied() -> None:
     assert max(peaks_v) / min(peaks_v) > 1.5 and max(peaks_v) > 0.1
     assert max(peaks_a) > 2.0
     kinds = set()
-    for seed in range(4):
+    for seed in range(11):
         kinds |= {s["kind"] for s in shapes(np.random.default_rng(seed), 15.0).meta["shapes"]}
-    assert kinds == {"circle", "polygon", "spiral", "sharp_polygon", "sharp_contour"}
+    assert kinds == {"circle", "polygon", "spiral", *SHARP_KINDS}
+
+
+def test_rectilinear_contours_are_closed_axis_parallel_and_within_their_circle() -> None:
+    """Every edge of a rectilinear contour runs along x or y (or is a fillet arc); it closes and stays in place."""
+    import shapely
+
+    centre, radius = np.array([0.05, -0.02]), 0.03
+    for seed in range(20):
+        path = rectilinear_contour(np.random.default_rng(seed), centre, radius)
+        assert np.allclose(path[0], path[-1])
+        assert np.all(np.hypot(*(path - centre).T) <= radius * (1 + 1e-9))
+        d = np.diff(path, axis=0)
+        long_edges = np.hypot(*d.T) > 2e-3  # longer than the longest fillet arc step at 0.2° (20 mm x 3.5 mrad)
+        assert np.all(np.min(np.abs(d[long_edges]), axis=1) < 1e-12)
+        assert shapely.LinearRing(path[:-1]).is_simple  # no self-intersection
 
 
 # --------------------------------------------------------------------------- plan and collect

@@ -179,6 +179,24 @@ def test_end_samples_bind_the_tangential_error_too(ann, corner):
     assert slack == pytest.approx(res.slack_sum, abs=1e-12)
 
 
+def test_tolerance_fraction_penalises_beyond_that_share_of_the_tolerance(fir, corner):
+    """tolerance_fraction f: the slack is counted beyond f·μ, and the worst normal deviation follows it down."""
+    target, alpha = corner
+    normal = np.column_stack([-np.sin(alpha), np.cos(alpha)])
+
+    def worst(res):
+        return float(np.max(np.abs(np.sum((res.gamma - target) * normal, axis=1))))
+
+    full = _run((fir, fir), target, alpha, tolerance_fraction=1.0)
+    quarter = _run((fir, fir), target, alpha, tolerance_fraction=0.25)
+    _, slack = penalised(quarter.gamma, target, normal, np.full(len(alpha), 0.25 * TOL))
+    assert quarter.improved and slack == pytest.approx(quarter.slack_sum, abs=1e-12)
+    # within μ the optimum reaches ~0.5 μ at the corner; with a quarter of μ the quarter holds
+    assert worst(quarter) < 0.25 * TOL * 1.05 < 0.4 * TOL < worst(full)
+    with pytest.raises(PrecompError, match="tolerance_fraction"):
+        small_config(tolerance_fraction=0.0)
+
+
 def test_limits_of_the_machine_hold_strictly(fir, corner):
     """With a machine whose acceleration limit binds, r still passes check_limits."""
     target, alpha = corner

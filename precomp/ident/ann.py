@@ -12,7 +12,7 @@ i.e. the window for output ``i`` ends ``lag`` samples before ``i`` and does *not
 are the first sample (the machine rests there before it moves), so every sample of a run
 has an output, including ``i = 0``.
 
-Normalisation (``"relative"``, the default, position invariant): the network sees
+Normalisation (``"relative"``: position invariant; the default is ``ann.toml``'s): the network sees
 ``(window - window[-1] - in_offset) / in_scale`` (per input) and predicts
 ``(gamma_i - window[-1] - out_offset) / out_scale``; ``"linear"`` is relative too and
 subtracts, besides, a least-squares linear prediction ``lin_w · (window - window[-1]) + lin_b``
@@ -20,7 +20,9 @@ fitted to the training windows before training, so the MLP learns only what a li
 of the window cannot (the nonlinear part); with :class:`PeriodicFeatures` that linear part also holds
 position-periodic motor forces (cogging, force ripple), which a relative-input network cannot locate;
 ``"linear_position"`` is ``"linear"`` with the absolute position in the newest input (position-dependent
-forces); ``"absolute"`` standardises the plain positions instead.
+forces); ``"increments"`` is ``"linear"`` with the window's sample-to-sample increments (standardised) as the
+MLP's inputs instead of its relative positions: the same information, but a corner or a velocity step is a step in
+the inputs rather than a kink, which the MLP resolves better; ``"absolute"`` standardises the plain positions.
 The normalisation lives inside the torch module, so :meth:`AxisModel.predict`
 and :meth:`AxisModel.jacobian` are in metres and include it.
 
@@ -53,7 +55,7 @@ if TYPE_CHECKING:
 CONFIG_PATH = Path(__file__).with_name("ann.toml")
 FILE_FORMAT = "precomp.ann"
 FILE_VERSION = 1
-NORMALISATIONS = ("relative", "linear", "linear_position", "absolute")
+NORMALISATIONS = ("relative", "linear", "linear_position", "increments", "absolute")
 
 
 def load_defaults(path: str | os.PathLike = CONFIG_PATH) -> dict[str, Any]:
@@ -145,6 +147,7 @@ def _net_class() -> Any:
             linear: bool,
             position: bool,
             periodic: PeriodicFeatures | None = None,
+            increments: bool = False,
         ) -> None:
             super().__init__()
             layers: list[nn.Module] = []
@@ -156,6 +159,7 @@ def _net_class() -> Any:
             self.mlp = nn.Sequential(*layers)
             self.relative = relative
             self.position = position
+            self.increments = increments
             self.register_buffer("in_offset", torch.zeros(history))
             self.register_buffer("in_scale", torch.ones(history))
             self.register_buffer("out_offset", torch.zeros(()))
@@ -175,7 +179,12 @@ def _net_class() -> Any:
 
         def normalise_inputs(self, windows: torch.Tensor) -> torch.Tensor:
             """Network inputs from windows in m."""
-            if self.relative:
+            if self.increments:
+                # sample-to-sample increments (position invariant); the last input stays 0, so that the
+                # network keeps the paper's 200 inputs
+                inc = windows[:, 1:] - windows[:, :-1]
+                windows = torch.cat([inc, torch.zeros_like(windows[:, :1])], dim=1)
+            elif self.relative:
                 rel = windows - windows[:, -1:]
                 # the newest relative input is always 0: "linear_position" puts the absolute position there
                 windows = torch.cat([rel[:, :-1], windows[:, -1:]], dim=1) if self.position else rel
@@ -218,14 +227,16 @@ def AxisNet(  # noqa: N802 - a factory standing in for the lazily built class
     linear: bool = False,
     position: bool = False,
     periodic: PeriodicFeatures | None = None,
+    increments: bool = False,
 ) -> Any:
     """The paper's per-axis MLP (Fig. 4): ``history`` inputs, LeakyReLU hidden layers, one output.
 
     Returns a ``torch.nn.Module``; with the defaults it has 117 322 weights (``linear`` adds a fixed
     FIR predictor as buffers, not trained weights; ``position`` puts the absolute position in the newest
-    input, which is always 0 when relative; ``periodic`` adds position-periodic terms to the fixed linear part).
+    input, which is always 0 when relative; ``periodic`` adds position-periodic terms to the fixed linear part;
+    ``increments`` feeds the MLP the window's sample-to-sample increments instead of its relative positions).
     """
-    return _net_class()(history, tuple(int(n) for n in hidden), slope, relative, linear, position, periodic)
+    return _net_class()(history, tuple(int(n) for n in hidden), slope, relative, linear, position, periodic, increments)
 
 
 def n_weights(net: Any) -> int:
@@ -471,10 +482,11 @@ class AxisModel:
             self.history,
             self.hidden,
             self.leaky_slope,
-            relative=self.normalisation in ("relative", "linear", "linear_position"),
-            linear=self.normalisation in ("linear", "linear_position"),
+            relative=self.normalisation in ("relative", "linear", "linear_position", "increments"),
+            linear=self.normalisation in ("linear", "linear_position", "increments"),
             position=self.normalisation == "linear_position",
             periodic=self.periodic,
+            increments=self.normalisation == "increments",
         )
 
     # ---- fitting
@@ -566,6 +578,8 @@ class AxisModel:
             y = y - _linear_regressors(windows_m, net.periodic) @ _linear_coef(net)
         if net.relative and net.position:
             w[:, -1] = newest
+        if net.increments:
+            w = np.concatenate([np.diff(windows_m, axis=1), np.zeros((len(w), 1))], axis=1)
         in_offset, in_scale = w.mean(axis=0), w.std(axis=0)
         in_scale = np.maximum(in_scale, max(float(in_scale.max()) * 1e-3, 1e-9))
         out_offset, out_scale = float(y.mean()), max(float(y.std()), 1e-9)
@@ -751,6 +765,7 @@ class AxisModel:
             "slope": self.leaky_slope,
             "relative": bool(net.relative),
             "position": bool(net.position),
+            "increments": bool(net.increments),
             "lin_w": net.lin_w.numpy().copy() if net.linear else None,
             "lin_b": float(net.lin_b) if net.linear else 0.0,
             "periodic": net.periodic,
@@ -831,6 +846,8 @@ def numpy_forward(weights: dict[str, Any], windows_m: np.ndarray) -> np.ndarray:
     inputs = rel
     if weights["relative"] and weights.get("position"):
         inputs = np.concatenate([rel[:, :-1], w[:, -1:]], axis=1)
+    if weights.get("increments"):
+        inputs = np.concatenate([np.diff(w, axis=1), np.zeros((len(w), 1))], axis=1)
     x = (inputs - weights["in_offset"]) / weights["in_scale"]
     *hidden, (w_out, b_out) = weights["layers"]
     for wl, bl in hidden:

@@ -82,6 +82,7 @@ class Stage2Config:
     """Stage-2 settings; defaults in ``optimize.toml`` ``[stage2]`` (documented there)."""
 
     penalty_per_um: float
+    tolerance_fraction: float
     smooth_weight: float
     end_samples: int
     full_horizon_max_samples: int
@@ -141,6 +142,8 @@ class Stage2Config:
             )
         if self.penalty_per_um <= 0 or not 0 <= self.limit_margin < 0.5:
             raise PrecompError("stage 2: penalty_per_um must be > 0 and limit_margin in [0, 0.5)")
+        if not 0 < self.tolerance_fraction <= 1:
+            raise PrecompError(f"stage 2: tolerance_fraction must be in (0, 1], got {self.tolerance_fraction}")
         if self.smooth_weight < 0:
             raise PrecompError(f"stage 2: smooth_weight must be >= 0, got {self.smooth_weight}")
 
@@ -975,6 +978,7 @@ def solve_stage2(
     t_start = time.perf_counter()
     cfg = config if config is not None else Stage2Config.load()
     tgt, r_init, al, tol = _check_inputs(target, r0, alpha, tol_m)
+    tol = tol * cfg.tolerance_fraction
     if len(models) != 2:
         raise PrecompError(f"stage 2: expected two axis models (x, y), got {len(models)}")
     margin = 1.0 - cfg.limit_margin
