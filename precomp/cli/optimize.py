@@ -15,7 +15,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="optimized reference for a part (stage 1 on the LTI model, stage 2 through the ANNs)",
         description=(
             "For each contour of the part: stage 1 fixes a minimum-time law on the LTI model within the tolerance "
-            "(eq. 8), stage 2 refines the 400 Hz reference through the per-axis ANNs (eq. 10). Writes the optimized "
+            "(eq. 8), stage 2 refines the 400 Hz reference through the per-axis ANNs (eq. 10), aiming within a "
+            "share of the tolerance (optimize.toml [stage2] tolerance_fraction). Writes the optimized "
             "reference (never one that breaks the machine's limits) and prints the predicted L1/L2/L-inf and the "
             "time; --run also runs it and the same-time baseline on the simulated stage."
         ),
