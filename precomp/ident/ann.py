@@ -563,11 +563,9 @@ class AxisModel:
         rng = np.random.default_rng(self.seed)
         n = min(len(train), self.stats_samples)
         pick = np.sort(rng.choice(len(train), size=n, replace=False)) if n < len(train) else np.arange(len(train))
-        w = windows_m = train.window_view()[train.starts[pick]]
+        windows_m = train.window_view()[train.starts[pick]]
         y = train.target[pick]
-        newest = w[:, -1].copy()
         if net.relative:
-            w = w - w[:, -1:]
             y = y - train.seq[train.starts[pick] + self.history - 1]
         if net.linear:
             lin_w, lin_b, per_w = _least_squares_linear(train, self.history, net.periodic)
@@ -576,10 +574,7 @@ class AxisModel:
             if net.periodic is not None:
                 net.per_w.copy_(torch.as_tensor(per_w))
             y = y - _linear_regressors(windows_m, net.periodic) @ _linear_coef(net)
-        if net.relative and net.position:
-            w[:, -1] = newest
-        if net.increments:
-            w = np.concatenate([np.diff(windows_m, axis=1), np.zeros((len(w), 1))], axis=1)
+        w = _mlp_inputs(windows_m, net.relative, net.position, net.increments)
         in_offset, in_scale = w.mean(axis=0), w.std(axis=0)
         in_scale = np.maximum(in_scale, max(float(in_scale.max()) * 1e-3, 1e-9))
         out_offset, out_scale = float(y.mean()), max(float(y.std()), 1e-9)
@@ -843,11 +838,7 @@ def numpy_forward(weights: dict[str, Any], windows_m: np.ndarray) -> np.ndarray:
     """Outputs (M,) in m of :meth:`AxisModel.numpy_weights` for windows (M × history, m), in NumPy."""
     w = np.asarray(windows_m, dtype=float)
     rel = w - w[:, -1:] if weights["relative"] else w
-    inputs = rel
-    if weights["relative"] and weights.get("position"):
-        inputs = np.concatenate([rel[:, :-1], w[:, -1:]], axis=1)
-    if weights.get("increments"):
-        inputs = np.concatenate([np.diff(w, axis=1), np.zeros((len(w), 1))], axis=1)
+    inputs = _mlp_inputs(w, weights["relative"], bool(weights.get("position")), bool(weights.get("increments")))
     x = (inputs - weights["in_offset"]) / weights["in_scale"]
     *hidden, (w_out, b_out) = weights["layers"]
     for wl, bl in hidden:
@@ -859,6 +850,17 @@ def numpy_forward(weights: dict[str, Any], windows_m: np.ndarray) -> np.ndarray:
     if weights.get("per_w") is not None:
         y = y + weights["periodic"].numpy(w) @ weights["per_w"]
     return y + w[:, -1] if weights["relative"] else y
+
+
+def _mlp_inputs(w: np.ndarray, relative: bool, position: bool, increments: bool) -> np.ndarray:
+    """The MLP's inputs before standardisation for windows (B × history, m): NumPy's ``normalise_inputs``."""
+    if increments:
+        return np.concatenate([np.diff(w, axis=1), np.zeros((len(w), 1))], axis=1)
+    if not relative:
+        return w
+    rel = w - w[:, -1:]
+    # the newest relative input is always 0: "linear_position" puts the absolute position there
+    return np.concatenate([rel[:, :-1], w[:, -1:]], axis=1) if position else rel
 
 
 def _linear_regressors(w: np.ndarray, periodic: PeriodicFeatures | None) -> np.ndarray:
