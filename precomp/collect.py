@@ -56,7 +56,10 @@ def make_plan(minutes: float, seed: int, config: dict[str, Any] | None = None) -
     total = 0.0
     while total < minutes * 60.0:
         index = len(plan)
-        kind = "random" if rng.random() < pc["random_fraction"] else "shapes"
+        u = rng.random()
+        kind = "random" if u < pc["random_fraction"] else "shapes"
+        if kind == "shapes" and u < pc["random_fraction"] + pc.get("timelaw_fraction", 0.0):
+            kind = "timelaw"
         duration = round(float(rng.uniform(*pc["run_duration_s"])), 3)
         traj_seed, machine_seed = (int(x) for x in np.random.SeedSequence([seed, index]).generate_state(2))
         plan.append(
@@ -93,7 +96,9 @@ def make_reference(entry: dict[str, Any], machine: Machine, config: dict[str, An
     from precomp import excite
 
     rng = np.random.default_rng(entry["trajectory_seed"])
-    make = excite.random_trajectory if entry["kind"] == "random" else excite.shapes
+    make = {"random": excite.random_trajectory, "shapes": excite.shapes, "timelaw": excite.timelaw_shapes}[
+        entry["kind"]
+    ]
     return make(rng, entry["duration_s"], machine.limits, config)
 
 

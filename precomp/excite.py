@@ -267,11 +267,14 @@ def shapes(
     duration_s: float,
     limits: Limits | None = None,
     config: dict[str, Any] | None = None,
+    timelaw: bool = False,
 ) -> Trajectory:
     """Circles, polygons and spirals for about ``duration_s`` (s), each at its own constant path speed.
 
     Each shape starts and ends at rest (jerk-limited ramps along the path); shapes are joined by
     point-to-point moves. ``meta["shapes"]`` lists each shape's kind, centre, radius and speed.
+    ``timelaw``: every shape is instead a sharp one (polygon, contour or rectilinear) traced on its fastest
+    time law with a small random correction, like an optimised reference (see :func:`timelaw_shapes`).
     """
     cfg = config or load_config()
     lim = limits or default_limits()
@@ -295,7 +298,7 @@ def shapes(
             if t_est <= 1.5 * remaining:
                 break
         _, path, speed, info = best
-        sharp = bool(rng.random() < sc["sharp_fraction"])
+        sharp = timelaw or bool(rng.random() < sc["sharp_fraction"])
         if sharp:
             # the paper's baseline on a part: constant speed, starting with a velocity step
             speed = min(_logu(rng, sc["sharp_speed_m_s"]), vcap)
@@ -326,7 +329,11 @@ def shapes(
                 _logu(rng, sc["transfer_jerk_m_s3"]),
             )
             b.add(move.duration, _sample(move), path[0])
-        if sharp:
+        if timelaw:
+            a_law = min(_logu(rng, sc["timelaw_acceleration_m_s2"]), acap)
+            info.update(_traverse_timelaw(b, rng, path, speed, a_law, sc))
+            b.hold(float(rng.uniform(0.05, 0.3)))
+        elif sharp:
             _traverse_constant(b, path, speed)
             b.hold(float(rng.uniform(0.05, 0.3)))
         else:
@@ -335,8 +342,24 @@ def shapes(
             _traverse(b, path, speed, a_ramp, _logu(rng, sc["ramp_jerk_m_s3"]))
         drawn.append(info)
     out = b.trajectory({"excitation": "shapes", "shapes": drawn, "duration_s": b.t})
-    _verify(out, lim, position_only=any(d["kind"] in SHARP_KINDS for d in drawn))
+    # the constant-speed sharp shapes may make the setpoint limiter act; time-law shapes stay within all limits
+    _verify(out, lim, position_only=not timelaw and any(d["kind"] in SHARP_KINDS for d in drawn))
     return out
+
+
+def timelaw_shapes(
+    rng: np.random.Generator,
+    duration_s: float,
+    limits: Limits | None = None,
+    config: dict[str, Any] | None = None,
+) -> Trajectory:
+    """Sharp shapes for about ``duration_s`` (s), each traced on its fastest time law (``excite.toml [timelaw]``).
+
+    The kind of motion stage 1 plans and stage 2 refines for a part: nearly stopping at sharp corners, where one
+    axis starts from standstill while the other stops, with small corrections riding on the path. The same
+    shapes, sizes and places as :func:`shapes`' sharp ones; within the machine's limits throughout.
+    """
+    return shapes(rng, duration_s, limits, config, timelaw=True)
 
 
 SHARP_KINDS = ("sharp_polygon", "sharp_contour", "sharp_rectilinear")
@@ -455,6 +478,57 @@ def _traverse_constant(b: _Builder, path: np.ndarray, speed: float) -> None:
         return np.column_stack([np.interp(s, s_knots, path[:, i]) for i in range(path.shape[1])])
 
     b.add(s_knots[-1] / speed, at, path[-1])
+
+
+def _traverse_timelaw(
+    b: _Builder, rng: np.random.Generator, path: np.ndarray, v_max: float, a_max: float, sc: dict[str, Any]
+) -> dict[str, Any]:
+    """Follow ``path`` from rest to rest on its fastest time law under per-axis ``v_max`` (m/s), ``a_max`` (m/s²).
+
+    Like the output stage 1 plans for a part: it slows down to (nearly) a stop at sharp corners, so one axis
+    starts from standstill while the other stops. A smooth random correction (per axis, RMS drawn from
+    ``sc["timelaw_correction_m"]``, Gaussian-smoothed over a time drawn from ``sc["timelaw_correction_s"]``,
+    tapered to zero at both ends) stands in for the small corrections an optimised reference carries.
+    Returns the description entries of the drawn law.
+    """
+    from precomp.optimize.timelaw import kinematic_time_law  # a point-mass time law: NumPy only
+
+    seg = np.hypot(*np.diff(path, axis=0).T)
+    s_knots = np.concatenate([[0.0], np.cumsum(seg)])
+    n = max(3, math.ceil(s_knots[-1] / float(sc["timelaw_spacing_m"])) + 1)
+    s = np.linspace(0.0, s_knots[-1], n)
+    xy = np.column_stack([np.interp(s, s_knots, path[:, i]) for i in range(2)])
+    law = kinematic_time_law(s, xy, a_max, v_max)
+    rms = _logu(rng, sc["timelaw_correction_m"])
+    width = _logu(rng, sc["timelaw_correction_s"])
+    n_samples = math.floor(law.total_s * b.rate) + 1
+    correction = _smooth_noise(rng, n_samples, width * b.rate, rms)
+
+    def at(tau: np.ndarray) -> np.ndarray:
+        pos = np.column_stack([np.interp(np.interp(tau, law.t, s), s_knots, path[:, i]) for i in range(2)])
+        k = np.clip(np.rint(tau * b.rate).astype(int), 0, n_samples - 1)
+        return pos + correction[k]
+
+    b.add(law.total_s, at, path[-1])
+    return {
+        "time_law": "fastest",
+        "acceleration_m_s2": round(a_max, 6),
+        "correction_rms_m": float(f"{rms:.3g}"),
+        "correction_s": round(width, 6),
+    }
+
+
+def _smooth_noise(rng: np.random.Generator, n: int, width_samples: float, rms: float) -> np.ndarray:
+    """(n, 2) Gaussian-smoothed white noise of per-axis RMS ``rms`` (m), tapered to 0 at both ends (Hann edges)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    noise = gaussian_filter1d(rng.standard_normal((n, 2)), sigma=width_samples, axis=0, mode="reflect")
+    edge = min(n // 2, max(1, math.ceil(4 * width_samples)))
+    taper = np.ones(n)
+    ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(edge) / edge)
+    taper[:edge], taper[n - edge :] = ramp, ramp[::-1]
+    std = noise.std(axis=0)
+    return noise * (rms / np.where(std > 0, std, 1.0)) * taper[:, None]
 
 
 def _traverse(b: _Builder, path: np.ndarray, speed: float, a_ramp: float, j_ramp: float) -> None:

@@ -759,19 +759,21 @@ def time_at_l2(time_s: Sequence[float], l2_um: Sequence[float], target_um: float
 
     The points are sorted by time; between the last point above the target and the first at or below it the
     curve is interpolated linearly in log(time) versus log(L2) (both vary over decades, roughly as a power law).
-    None when even the fastest point is at or below the target (the curve would have to be extrapolated) or no
-    point reaches it.
+    A point exactly at the target gives its own time. None when the fastest point is already below the target
+    (the curve would have to be extrapolated) or no point reaches it.
     """
     t = np.asarray(time_s, dtype=float)
     e = np.asarray(l2_um, dtype=float)
     order = np.argsort(t)
     t, e = t[order], e[order]
     ok = np.flatnonzero(e <= target_um)
-    if ok.size == 0 or ok[0] == 0 or not target_um > 0:
+    if ok.size == 0 or not target_um > 0:
         return None
     i = int(ok[0])
     if e[i] == target_um:
         return float(t[i])
+    if i == 0:
+        return None
     x0, x1 = np.log(t[i - 1]), np.log(t[i])
     y0, y1 = np.log(e[i - 1]), np.log(e[i])
     return float(np.exp(x0 + (np.log(target_um) - y0) * (x1 - x0) / (y1 - y0)))

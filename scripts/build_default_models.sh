@@ -2,15 +2,15 @@
 # Rebuild the shipped default models for the default simulated stage from nothing, reproducibly:
 # collect -> identify -> train. Same seed, same data, same models (CPU, one torch thread per axis).
 #   scripts/build_default_models.sh [MODELS_DIR] [DATA_DIR]
-# Takes about 15-20 minutes on 2 cores (collect < 1 min, identify ~1.5 min, the two axes trained in parallel
-# ~12-14 min).
+# Takes about 27 minutes on 2 cores (collect 2.5 min, identify 1.5 min, the two axes trained in parallel 22 min,
+# validation 1 min).
 set -euo pipefail
 models=${1:-models}
 data=${2:-data/default}
 seed=${SEED:-0}
 export OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 
-precomp collect -o "$data" --minutes 240 --seed "$seed" --workers 2
+precomp collect -o "$data" --minutes 300 --seed "$seed" --workers 2
 precomp identify "$data" -o "$models/lti.json" --order 4
 precomp train "$data" -o "$models" --seed "$seed" --threads 1 --workers 2
 precomp validate-models --models "$models" --data "$data"

@@ -18,7 +18,15 @@ import pytest
 
 from precomp.collect import collect, make_plan
 from precomp.errors import PrecompError
-from precomp.excite import SHARP_KINDS, default_limits, load_config, random_trajectory, rectilinear_contour, shapes
+from precomp.excite import (
+    SHARP_KINDS,
+    default_limits,
+    load_config,
+    random_trajectory,
+    rectilinear_contour,
+    shapes,
+    timelaw_shapes,
+)
 from precomp.logs import Run, read_run, setpoints
 from precomp.machine.base import Machine
 from precomp.machine.presets import DEFAULT_PRESET, load_preset
@@ -62,7 +70,7 @@ def small_config() -> dict[str, Any]:
 # --------------------------------------------------------------------------- excitation
 
 
-@pytest.mark.parametrize("make", [random_trajectory, shapes])
+@pytest.mark.parametrize("make", [random_trajectory, shapes, timelaw_shapes])
 def test_excitation_is_within_limits_and_workspace_margin(make: Any) -> None:
     limits = default_limits()
     margin = load_config()["workspace_margin_m"]
@@ -104,8 +112,24 @@ def test_only_sharp_shapes_exceed_the_acceleration_limit() -> None:
             assert any(d["kind"] in SHARP_KINDS for d in traj.meta["shapes"])
 
 
+def test_timelaw_shapes_are_sharp_shapes_stopping_at_corners() -> None:
+    """Time-law shapes: only sharp kinds, each on its own time law, nearly stopping at corners, within limits."""
+    limits = default_limits()
+    for seed in range(3):
+        traj = timelaw_shapes(np.random.default_rng(seed), 10.0)
+        drawn = traj.meta["shapes"]
+        assert drawn and all(d["kind"] in SHARP_KINDS and d["time_law"] == "fastest" for d in drawn)
+        assert check_limits(traj, limits) == []  # unlike the constant-speed sharp shapes, nothing is clipped
+        vel, acc = derivatives(traj)
+        # a fastest time law accelerates at a limit and slows down at every corner, not only where a shape starts
+        # and ends (the constant-speed shapes slow down about twice per shape: 4-12 times for 2-5 shapes)
+        slow = np.hypot(*vel.T) < 0.1 * np.hypot(*vel.T).max()
+        assert np.count_nonzero(slow[1:] & ~slow[:-1]) > 3 * len(drawn)
+        assert np.abs(acc).max() > 0.25
+
+
 def test_excitation_is_deterministic_for_a_seed() -> None:
-    for make in (random_trajectory, shapes):
+    for make in (random_trajectory, shapes, timelaw_shapes):
         a = make(np.random.default_rng(11), 5.0)
         b = make(np.random.default_rng(11), 5.0)
         c = make(np.random.default_rng(12), 5.0)
@@ -151,7 +175,7 @@ def test_plan_is_deterministic_and_extends() -> None:
     assert make_plan(2.0, seed=4) == short
     assert long[: len(short)] == short and len(long) > len(short)
     assert sum(e["duration_s"] for e in short) >= 120.0
-    assert {e["kind"] for e in long} == {"random", "shapes"}
+    assert {e["kind"] for e in make_plan(20.0, seed=4)} == {"random", "shapes", "timelaw"}
     assert len({e["trajectory_seed"] for e in long}) == len(long)
     assert make_plan(2.0, seed=5) != short
 

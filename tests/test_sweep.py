@@ -315,6 +315,7 @@ def test_time_at_l2_and_time_saved_on_power_laws():
     assert time_at_l2(t, base_l2, 200.0 / 8.0**1.5) == pytest.approx(8.0)
     assert time_at_l2(t[::-1], base_l2[::-1], 200.0 / 3.0**1.5) == pytest.approx(3.0)  # order does not matter
     assert time_at_l2(t, base_l2, 1000.0) is None  # faster than the fastest point: no extrapolation
+    assert time_at_l2(t, base_l2, base_l2[0]) == 0.5  # the fastest point itself, exactly at the target
     assert time_at_l2(t, base_l2, 1.0) is None  # never reached
     opt_t = np.array([0.6, 1.2, 2.4])
     curve = {"time_s": opt_t, "l2_um": 40.0 / opt_t, "base_time_s": t, "base_l2_um": base_l2}
@@ -323,6 +324,8 @@ def test_time_at_l2_and_time_saved_on_power_laws():
     assert saved["opt_time_s"] == pytest.approx(t_opt) and saved["base_time_s"] == pytest.approx(t_base)
     assert saved["saved_pct"] == pytest.approx(100 * (1 - t_opt / t_base))
     assert time_saved(curve, 100.0) is None  # the optimized curve does not reach 100 µm from below
+    fastest = time_saved(curve, 40.0 / 0.6)  # at the optimized curve's fastest point
+    assert fastest["opt_time_s"] == 0.6 and fastest["base_time_s"] == pytest.approx((200.0 * 0.6 / 40.0) ** (1 / 1.5))
 
 
 def test_tradeoff_curves_pool_the_groups_parts(tmp_path):

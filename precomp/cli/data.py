@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "collect",
-        help="collect an identification data set (random motions and regular shapes) on a machine",
+        help="collect an identification data set (random motions, regular shapes, part-like shapes) on a machine",
         description=(
             "Run a deterministic plan of excitation trajectories (random jerk-limited motions; circles, polygons "
             "and spirals at constant speeds; defaults in precomp/excite.toml) on a machine and write one MCAP per "
