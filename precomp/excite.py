@@ -353,7 +353,7 @@ def timelaw_shapes(
     limits: Limits | None = None,
     config: dict[str, Any] | None = None,
 ) -> Trajectory:
-    """Sharp shapes for about ``duration_s`` (s), each traced on its fastest time law (``excite.toml [timelaw]``).
+    """Sharp shapes for about ``duration_s`` (s), each on its fastest time law (``excite.toml [shapes] timelaw_*``).
 
     The kind of motion stage 1 plans and stage 2 refines for a part: nearly stopping at sharp corners, where one
     axis starts from standstill while the other stops, with small corrections riding on the path. The same

@@ -28,7 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="collect an identification data set (random motions, regular shapes, part-like shapes) on a machine",
         description=(
             "Run a deterministic plan of excitation trajectories (random jerk-limited motions; circles, polygons "
-            "and spirals at constant speeds; defaults in precomp/excite.toml) on a machine and write one MCAP per "
+            "and spirals at constant speeds; sharp part-like contours at constant speed or on their fastest time "
+            "law; defaults in precomp/excite.toml) on a machine and write one MCAP per "
             "run plus dataset.json. Resumable: finished runs in DIR are kept. Prints one JSON line."
         ),
     )
