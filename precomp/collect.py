@@ -57,9 +57,8 @@ def make_plan(minutes: float, seed: int, config: dict[str, Any] | None = None) -
     while total < minutes * 60.0:
         index = len(plan)
         u = rng.random()
-        kind = "random" if u < pc["random_fraction"] else "shapes"
-        if kind == "shapes" and u < pc["random_fraction"] + pc.get("timelaw_fraction", 0.0):
-            kind = "timelaw"
+        random_below, timelaw_below = pc["random_fraction"], pc["random_fraction"] + pc.get("timelaw_fraction", 0.0)
+        kind = "random" if u < random_below else "timelaw" if u < timelaw_below else "shapes"
         duration = round(float(rng.uniform(*pc["run_duration_s"])), 3)
         traj_seed, machine_seed = (int(x) for x in np.random.SeedSequence([seed, index]).generate_state(2))
         plan.append(
