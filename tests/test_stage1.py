@@ -356,3 +356,28 @@ def test_points_snap_to_sharp_corners() -> None:
     # a fine circle turns by 360/200 = 1.8° per vertex: no corners
     phi = np.linspace(0, 2 * np.pi, 200, endpoint=False)
     assert corner_arc_lengths(Contour(0.01 * np.column_stack([np.cos(phi), np.sin(phi)]), name="c"), 20.0).size == 0
+
+
+def test_rk4_forms_match_the_exact_response() -> None:
+    """Both RK4 forms used in the NLP (whole-matrix, and repeated squaring for many sub-steps) reproduce the
+    exact first-order-hold response of a two-axis loop over steps of different lengths."""
+    import casadi as ca
+
+    from precomp.optimize.stage1 import _foh_matrices, _rk4_squaring_function, _rk4_vectorised
+
+    model = toy_lti()
+    A, B = np.asarray(model.A), np.asarray(model.B)
+    rng = np.random.default_rng(3)
+    K = 7
+    z, r0, r1 = rng.normal(size=(4, K)), rng.normal(size=(2, K)), rng.normal(size=(2, K))
+    h = np.linspace(1e-4, 4e-3, K)
+    phi, P, Q = _foh_matrices(A, B, h)
+    exact = np.stack([phi[k] @ z[:, k] + P[k] @ r0[:, k] + Q[k] @ r1[:, k] for k in range(K)], axis=1)
+    vec = np.asarray(ca.evalf(_rk4_vectorised(A, B, 3, ca.DM(z), ca.DM(r0), ca.DM(r1), ca.DM(h.reshape(1, -1)))))
+    sq = np.asarray(_rk4_squaring_function(A, B, 24).map(K)(z, r0, r1, h.reshape(1, -1)))
+    scale = np.max(np.abs(exact))
+    assert np.max(np.abs(vec - exact)) < 1e-4 * scale  # RK4 truncation at h·ω up to 0.6
+    assert np.max(np.abs(sq - exact)) < 1e-7 * scale
+    # 8x more sub-steps: RK4's h^4 error shrinks by ~8^4
+    assert np.max(np.abs(sq - exact)) < np.max(np.abs(vec - exact)) / 500
+    assert not np.allclose(vec, z)  # the steps do move the state

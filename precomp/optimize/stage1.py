@@ -11,7 +11,7 @@ last point (``end_condition``; all states at rest is an option). The acceleratio
 by default, the paper's literal (8j) as an option (``acceleration_operator``; why in optimize.toml).
 Initial guess: the kinematic time law with the model inverse along it (nearly feasible), solved with a
 monotone barrier from a small μ. Cost: Σ Δτ_k + the smoothness term of r (optimize.toml). CasADi Opti, vectorised
-MX (one mapped RK4 function over all intervals), IPOPT with the exact Hessian and MUMPS; variables are
+MX (RK4 as whole-matrix operations over all intervals), IPOPT with the exact Hessian and MUMPS; variables are
 scaled to O(1) (positions in mm from the contour's centre, time in units of the typical step).
 
 All inputs and outputs are SI (m, s). ``solve_stage1`` solves the whole contour at once;
@@ -213,38 +213,34 @@ def simulate_foh(
     return z, z @ C.T + r @ D.T
 
 
-def _rk4_function(A: np.ndarray, B: np.ndarray, substeps: int, squaring: bool = False) -> Any:
-    """CasADi function (z, r0, r1, h) -> z after one interval of length h, RK4 with ``substeps`` sub-steps.
+def _rk4_vectorised(A: np.ndarray, B: np.ndarray, substeps: int, z: Any, r0: Any, r1: Any, h: Any) -> Any:
+    """RK4 of ż = Az + Br over K intervals at once: columns of z (n, K), r0, r1 (2, K), steps h (1, K).
 
-    The input is linear from r0 to r1 over the interval (first-order hold). With ``squaring`` (and an
-    even count) the same map is built by repeated squaring, see :func:`_rk4_squaring_function`.
+    The input is linear from r0 to r1 inside each interval (first-order hold). A few whole-matrix MX
+    operations: evaluating and differentiating them costs a handful of small matrix products, where a
+    scalar RK4 function mapped over the K intervals made IPOPT's Jacobian and Hessian 4x slower.
     """
     import casadi as ca
 
     n = A.shape[0]
-    z = ca.SX.sym("z", n)
-    r0 = ca.SX.sym("r0", 2)
-    r1 = ca.SX.sym("r1", 2)
-    h = ca.SX.sym("h")
     Am, Bm = ca.DM(A), ca.DM(B)
-    if squaring and substeps % 2 == 0:
-        return _rk4_squaring_function(A, B, substeps, (z, r0, r1, h))
-    dt = h / substeps
+    dt = ca.repmat(h / substeps, n, 1)
+    Bu0, dBu = ca.mtimes(Bm, r0), ca.mtimes(Bm, r1 - r0) / substeps
     x = z
     for j in range(substeps):
-        ua = r0 + (r1 - r0) * (j / substeps)
-        um = r0 + (r1 - r0) * ((j + 0.5) / substeps)
-        ub = r0 + (r1 - r0) * ((j + 1) / substeps)
-        k1 = ca.mtimes(Am, x) + ca.mtimes(Bm, ua)
-        k2 = ca.mtimes(Am, x + 0.5 * dt * k1) + ca.mtimes(Bm, um)
-        k3 = ca.mtimes(Am, x + 0.5 * dt * k2) + ca.mtimes(Bm, um)
-        k4 = ca.mtimes(Am, x + dt * k3) + ca.mtimes(Bm, ub)
+        ua, um, ub = Bu0 + dBu * j, Bu0 + dBu * (j + 0.5), Bu0 + dBu * (j + 1)
+        k1 = ca.mtimes(Am, x) + ua
+        k2 = ca.mtimes(Am, x + 0.5 * dt * k1) + um
+        k3 = ca.mtimes(Am, x + 0.5 * dt * k2) + um
+        k4 = ca.mtimes(Am, x + dt * k3) + ub
         x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return ca.Function(f"rk4_{substeps}", [z, r0, r1, h], [x])
+    return x
 
 
-def _rk4_squaring_function(A: np.ndarray, B: np.ndarray, substeps: int, syms: tuple[Any, ...]) -> Any:
-    """RK4 with ``substeps`` = q·2^j sub-steps, evaluated as T4(M/substeps)^q squared j times.
+def _rk4_squaring_function(A: np.ndarray, B: np.ndarray, substeps: int) -> Any:
+    """CasADi function (z, r0, r1, h) -> z after one interval of length h, the input linear from r0 to r1.
+
+    RK4 with ``substeps`` = q·2^j sub-steps, evaluated as T4(M/substeps)^q squared j times.
 
     In the interval's own time σ ∈ [0, 1], the state w = (z, u, δ) with u = r0 + δσ, δ = r1 - r0 obeys
     w' = M w, M = [[hA, hB, 0], [0, 0, I], [0, 0, 0]]: autonomous and linear, so an RK4 step of size 1/m
@@ -253,8 +249,8 @@ def _rk4_squaring_function(A: np.ndarray, B: np.ndarray, substeps: int, syms: tu
     """
     import casadi as ca
 
-    z, r0, r1, h = syms
     n = A.shape[0]
+    z, r0, r1, h = ca.SX.sym("z", n), ca.SX.sym("r0", 2), ca.SX.sym("r1", 2), ca.SX.sym("h")
     q, j = substeps, 0
     while q % 2 == 0:
         q //= 2
@@ -629,18 +625,21 @@ def _solve_nlp(
     DT = opti.variable(1, M - 1)
     V = opti.variable(2, M - 1)
 
-    # dynamics (8b): one mapped RK4 function per sub-step count, over all its intervals at once
+    # dynamics (8b): per sub-step count, RK4 over all its intervals at once
     for ns in np.unique(steps):
         cols = np.nonzero(steps == ns)[0]
-        f = _rk4_function(A_h, B_h, int(ns), squaring=ns >= cfg.squaring_from).map(len(cols))
         if len(cols) == cols[-1] - cols[0] + 1:
-            sl = slice(int(cols[0]), int(cols[-1]) + 1)
-            sl1 = slice(int(cols[0]) + 1, int(cols[-1]) + 2)
-            opti.subject_to(f(Z[:, sl], R[:, sl], R[:, sl1], DT[:, sl]) - Z[:, sl1] == 0)
+            c0 = slice(int(cols[0]), int(cols[-1]) + 1)
+            c1 = slice(int(cols[0]) + 1, int(cols[-1]) + 2)
         else:
-            cl = [int(c) for c in cols]
-            cl1 = [c + 1 for c in cl]
-            opti.subject_to(f(Z[:, cl], R[:, cl], R[:, cl1], DT[:, cl]) - Z[:, cl1] == 0)
+            c0 = [int(c) for c in cols]
+            c1 = [c + 1 for c in c0]
+        if ns >= cfg.squaring_from and ns % 2 == 0:
+            f = _rk4_squaring_function(A_h, B_h, int(ns)).map(len(cols))
+            z_next = f(Z[:, c0], R[:, c0], R[:, c1], DT[:, c0])
+        else:
+            z_next = _rk4_vectorised(A_h, B_h, int(ns), Z[:, c0], R[:, c0], R[:, c1], DT[:, c0])
+        opti.subject_to(z_next - Z[:, c1] == 0)
 
     # output (8c) in the local frame (8f-h): zero tangential, |normal| <= mu
     G = ca.mtimes(ca.DM(C_h), Z) + ca.mtimes(ca.DM(D), R) + ca.repmat(ca.DM(g_off), 1, M)
