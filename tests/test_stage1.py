@@ -145,14 +145,31 @@ def test_stage1_respects_the_tolerance(solved, square: Contour) -> None:
     assert res.s[0] == 0.0 and res.s[-1] == pytest.approx(square.length)
     assert np.allclose(res.t, np.concatenate([[0.0], np.cumsum(res.dtau)]))
     assert res.T_s == pytest.approx(res.t[-1])
-    # predicted error at the points, and the exact model between them
-    assert np.max(np.abs(res.deviation)) <= MU * (1 + 1e-3)
+    # predicted error at the points within the planning band, and the exact model between them within μ
+    band = cfg.tolerance_fraction * MU
+    assert 0 < cfg.tolerance_fraction <= 1 and np.allclose(res.mu_m, band)
+    assert np.max(np.abs(res.deviation)) <= band * (1 + 1e-3)
     assert res.model_error_m < 1e-6
     lti = toy_lti()
     g = fine_output(res, lti)
     assert np.max(deviation(g, [square])) <= MU * 1.05
-    # the tolerance is used (the time-optimal solution sits on the band somewhere)
-    assert np.max(np.abs(res.deviation)) > 0.9 * MU
+    # the band is used (the time-optimal solution sits on its edge somewhere)
+    assert np.max(np.abs(res.deviation)) > 0.9 * band
+
+
+def test_stage1_tolerance_fraction_narrows_the_band(square: Contour) -> None:
+    """A narrower planning band keeps the output closer to the contour and costs time; the points stay the same
+    (spaced from μ); out-of-range fractions are refused."""
+    lti = toy_lti()
+    full = solve_stage1(lti, square, a_max=1.0, v_max=1.5, tol_m=MU, config={"tolerance_fraction": 1.0})
+    half = solve_stage1(lti, square, a_max=1.0, v_max=1.5, tol_m=MU, config={"tolerance_fraction": 0.5})
+    assert full.n_points == half.n_points
+    assert np.max(np.abs(full.deviation)) > 0.9 * MU
+    assert np.max(np.abs(half.deviation)) <= 0.5 * MU * (1 + 1e-3)
+    assert half.T_s > full.T_s
+    for bad in (0.0, 1.5):
+        with pytest.raises(PrecompError, match="tolerance_fraction"):
+            load_config({"tolerance_fraction": bad})
 
 
 def test_stage1_starts_at_rest_and_settles_within_tolerance(solved) -> None:

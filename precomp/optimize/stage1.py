@@ -5,7 +5,8 @@ the model state z_k and the input r_k; per interval k: the step Δτ_k ≥ 0 and
 velocity v_k (lifted, v_k·Δτ_k = γ_{k+1} - γ_k, so |v| ≤ v_max are bounds and the acceleration limit
 |v_k - v_{k-1}| ≤ a_max·(Δτ_{k-1} + Δτ_k)/2 is linear). The output γ_k = C z_k + D r_k is written in the
 local frame of eq. (6–7) (rotation by the tangent angle α_k): its tangential component is zero and
-|normal| ≤ μ_k. The dynamics are RK4 of the continuous model with step Δτ_k (sub-steps, input linear
+|normal| ≤ μ_k, a band narrower than the tolerance μ (μ_k = tolerance_fraction · μ: why in optimize.toml).
+The dynamics are RK4 of the continuous model with step Δτ_k (sub-steps, input linear
 inside the interval). Start at rest; at the end, with the input held, the output must settle within μ of the
 last point (``end_condition``; all states at rest is an option). The acceleration operator is the chord one
 by default, the paper's literal (8j) as an option (``acceleration_operator``; why in optimize.toml).
@@ -50,7 +51,8 @@ Progress = Callable[[str], None]
 class Stage1Config:
     """Stage-1 settings; defaults come from the ``[stage1]`` table of ``optimize.toml`` (documented there)."""
 
-    spacing_per_tolerance: float = 4.5
+    spacing_per_tolerance: float = 3.0
+    tolerance_fraction: float = 0.5
     corner_snap_deg: float = 0.0
     min_points: int = 50
     max_points: int = 2500
@@ -107,6 +109,8 @@ def load_config(config: Stage1Config | dict[str, Any] | None = None) -> Stage1Co
         raise PrecompError(f"stage 1: end_condition is 'settle' or 'rest', got {cfg.end_condition!r}")
     if cfg.acceleration_operator not in ("chord", "paper"):
         raise PrecompError(f"stage 1: acceleration_operator is 'chord' or 'paper', got {cfg.acceleration_operator!r}")
+    if not 0 < cfg.tolerance_fraction <= 1:
+        raise PrecompError(f"stage 1: tolerance_fraction must be in (0, 1], got {cfg.tolerance_fraction}")
     if cfg.rk4_substeps < 1 or cfg.min_points < 3 or cfg.max_points < cfg.min_points:
         raise PrecompError("stage 1: need rk4_substeps >= 1 and 3 <= min_points <= max_points")
     return cfg
@@ -123,9 +127,10 @@ class Stage1Result:
     ``gamma`` (N, 2) predicted output m; ``deviation`` (N,) predicted signed normal error m (positive to
     the left of the direction of travel); ``T_s`` total time s. ``status``/``iterations``/``solve_s``
     are IPOPT's (summed over windows for the receding horizon), ``success`` whether IPOPT converged and
-    the predicted deviation is within μ. Also: ``xy`` (N, 2) the target points, ``z`` (N, n) model
+    the predicted deviation is within the band ``mu_m``. Also: ``xy`` (N, 2) the target points, ``z`` (N, n) model
     states, ``velocity`` (N-1, 2) output chord velocities m/s, ``acceleration`` (N, 2) m/s² (the
-    discrete operators of :mod:`precomp.optimize.timelaw`), ``mu_m`` (N,) the tolerance,
+    discrete operators of :mod:`precomp.optimize.timelaw`), ``mu_m`` (N,) the band planned within
+    (``tolerance_fraction`` · μ),
     ``model_error_m`` the largest difference between the RK4 prediction and the exact
     (matrix-exponential) response to the same r, ``windows`` the number of solves, ``guess_T_s`` the
     kinematic time law's duration, ``message`` a one-line summary.
@@ -299,6 +304,7 @@ class _Path:
     a: np.ndarray
     vmax: np.ndarray
     r_box: np.ndarray | None  # (2, 2) workspace for r and γ, or None
+    settle_mu: float  # how far (m) the held output may drift from the last point after the end
 
 
 @dataclass
@@ -386,8 +392,12 @@ def _sample_path(
     v: np.ndarray,
     limits: Limits | None,
     corner_snap_deg: float = 0.0,
+    band_fraction: float = 1.0,
 ) -> _Path:
     """N points from s = 0 to s = length (the start point again: a closed contour is traced once).
+
+    The output is to stay within ``band_fraction`` · ``tol_m`` of each point, and within ``tol_m`` of the last
+    one while it comes to rest after the end.
 
     Equally spaced in arc length, except that with ``corner_snap_deg`` > 0 the point nearest each sharper
     corner is moved onto it: between two points the output may cut a corner unseen, by up to
@@ -410,7 +420,8 @@ def _sample_path(
         box = np.asarray(limits.position_m, dtype=float)
         if np.any(xy < box[:, 0]) or np.any(xy > box[:, 1]):
             raise PrecompError("stage 1: the contour leaves the machine's workspace")
-    return _Path(s, xy, tan, nrm, np.full(n_points, tol_m), length / (n_points - 1), a, v, box)
+    band = np.full(n_points, band_fraction * tol_m)
+    return _Path(s, xy, tan, nrm, band, length / (n_points - 1), a, v, box, settle_mu=tol_m)
 
 
 def settle_times(A: np.ndarray, cfg: Stage1Config) -> np.ndarray:
@@ -692,7 +703,7 @@ def _solve_nlp(
             Ez, Er = settle_maps(model, settle_times(A, cfg))
             Ez = np.concatenate([Ez, np.zeros((1, *Ez.shape[1:]))])
             Er = np.concatenate([Er, np.zeros((1, 2, 2))])
-            frame = np.vstack([tan[-1], nrm[-1]]) * (L / mu[-1])
+            frame = np.vstack([tan[-1], nrm[-1]]) * (L / path.settle_mu)
             Mz = np.vstack([frame @ ez * Sz[None, :] / L for ez in Ez])
             Mr = np.vstack([frame @ (er + G0) for er in Er])
             off = np.tile(frame @ ((G0 @ scale.c - path.xy[idx[-1]]) / L), len(Ez))
@@ -858,7 +869,7 @@ def _raise_if_failed(result: Stage1Result) -> Stage1Result:
         why = f"IPOPT stopped with {result.status}"
     raise Stage1Error(
         f"stage 1: {why}; best iterate: max predicted normal deviation {result.max_deviation_m * 1e6:.1f} µm "
-        f"for {result.mu_m.max() * 1e6:g} µm, T = {result.T_s:.4f} s",
+        f"for a band of {result.mu_m.max() * 1e6:g} µm, T = {result.T_s:.4f} s",
         replace(result, success=False),
     )
 
@@ -882,7 +893,7 @@ def _setup(
         n_points = n_points_for(float(contour.length), tol_m, cfg)
     if int(n_points) < 3:
         raise PrecompError(f"stage 1: need at least 3 points, got {n_points}")
-    path = _sample_path(contour, int(n_points), tol_m, a, v, limits, cfg.corner_snap_deg)
+    path = _sample_path(contour, int(n_points), tol_m, a, v, limits, cfg.corner_snap_deg, cfg.tolerance_fraction)
     guess, scale = _initial_guess(path, model, cfg)
     return cfg, model, path, guess, scale
 
@@ -904,7 +915,8 @@ def solve_stage1(
     """Minimum-time trajectory of the LTI model ``lti`` (continuous A, B, C, D; SI) along ``contour``.
 
     ``a_max`` (m/s²) and ``v_max`` (m/s) bound the output per axis (scalars or per axis); they must not
-    exceed ``limits`` (the machine's), whose workspace also bounds r and γ. ``tol_m`` is μ (m). ``n_points``
+    exceed ``limits`` (the machine's), whose workspace also bounds r and γ. ``tol_m`` is μ (m); the output
+    is planned within ``tolerance_fraction`` · μ of the contour (optimize.toml). ``n_points``
     overrides N (default from the length and μ, see optimize.toml). ``progress`` receives one-line
     status strings (per IPOPT iteration). Raises :class:`Stage1Error` (a PrecompError) when no trajectory
     within the tolerance is found; its ``result`` holds the best iterate flagged ``success=False``.
