@@ -5,7 +5,8 @@
   rebuilt as glyph outlines of DejaVu Sans Bold (the font matplotlib ships, freely licensed), 40 mm tall
   (glyph bounding box), with the font's quadratic Bézier segments kept.
 * ``letter_y.svg``: a held-out part of the same kind (never used while developing the optimizer or the models;
-  issue 5's "a part never shown during development").
+  issue 5's "a part never shown during development"); ``letter_n.svg``, ``letter_s.svg``, ``letter_z.svg``: three
+  more, added when the optimizer's last change (stage 1's tolerance band) had been measured, and only run since.
 * ``airfoil.svg``: the paper's airfoil test case (an Eppler e344 in the paper), rebuilt as an analytic
   NACA 6412 (6 % camber at 40 % chord, 12 % thick, closed trailing edge), chord 150 mm, with a
   rectangular notch cut into the leading edge for the structural spar (paper, Fig. 2c). The surfaces are
@@ -28,7 +29,7 @@ from scipy.optimize import brentq
 from precomp._files import atomic_write
 from precomp.geometry import _num, glyph_svg, svg_document
 
-LETTERS = ("u", "r", "c", "h", "y")
+LETTERS = ("u", "r", "c", "h", "y", "n", "s", "z")
 LETTER_HEIGHT_MM = 40.0
 
 CHORD_MM = 150.0

@@ -395,10 +395,12 @@ def test_make_geometries_is_deterministic_and_up_to_date() -> None:
     spec.loader.exec_module(module)
     first, second = module.build(), module.build()
     assert first == second
-    assert sorted(first) == sorted(f"{n}.svg" for n in (*PAPER_PARTS, "letter_y"))  # letter_y: the held-out part
+    held_out = ("letter_y", "letter_n", "letter_s", "letter_z")  # issue 5's parts never shown during development
+    assert sorted(first) == sorted(f"{n}.svg" for n in (*PAPER_PARTS, *held_out))
     for name, text in first.items():
         assert (REPO / "geometries" / name).read_text(encoding="utf-8") == text, f"{name} is out of date"
-        assert re.search(r" [QC][-\d.]", text), f"{name} lost its Bézier segments"
+        if name != "letter_z.svg":  # the z glyph has straight edges only
+            assert re.search(r" [QC][-\d.]", text), f"{name} lost its Bézier segments"
 
 
 def test_letter_loads_fast() -> None:
