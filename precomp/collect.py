@@ -51,13 +51,14 @@ def make_plan(minutes: float, seed: int, config: dict[str, Any] | None = None) -
     if not (minutes > 0 and np.isfinite(minutes)):
         raise PrecompError(f"collect: --minutes must be positive, got {minutes}")
     pc = cfg["plan"]
+    random_below = pc["random_fraction"]
+    timelaw_below = random_below + pc.get("timelaw_fraction", 0.0)
     rng = np.random.default_rng(np.random.SeedSequence([seed, _PLAN_STREAM]))
     plan: list[dict[str, Any]] = []
     total = 0.0
     while total < minutes * 60.0:
         index = len(plan)
         u = rng.random()
-        random_below, timelaw_below = pc["random_fraction"], pc["random_fraction"] + pc.get("timelaw_fraction", 0.0)
         kind = "random" if u < random_below else "timelaw" if u < timelaw_below else "shapes"
         duration = round(float(rng.uniform(*pc["run_duration_s"])), 3)
         traj_seed, machine_seed = (int(x) for x in np.random.SeedSequence([seed, index]).generate_state(2))
