@@ -7,7 +7,7 @@ sample of the compiled evaluation (all five outputs at once), single-threaded: t
 ``--repeats`` timings, and whether the median stays within the 10 µs per sample of issue 19 (the real-time GP
 step at 1 kHz, well inside the 1 ms cycle).
 
-    python scripts/bench_gp.py [--json] [--repeats N] [--preset NAME]
+    python scripts/bench_gp.py [--json] [--repeats N] [--machine NAME]
 """
 
 from __future__ import annotations
@@ -35,9 +35,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--repeats", type=int, default=7, help="timing repeats (median and best are reported)")
-    ap.add_argument("--preset", default="ball_screw_feed_drive", help="feed-drive preset name or TOML path")
+    ap.add_argument("--machine", default="ball_screw_feed_drive", help="feed-drive machine: a bundled name or a TOML file")
     args = ap.parse_args(argv)
-    machine = FeedDrive(args.preset)
+    machine = FeedDrive(args.machine)
     t0 = time.perf_counter()
     X, y = collect_phi_nl(machine, seed=100)
     gp = PhiGP().fit(X, y)

@@ -10,7 +10,7 @@
 - ``effects``: for each physical effect, the letter-r L∞/L2 with that effect switched off alone (seed 0), their
   change, and the RMS (over samples) distance between the measured paths with and without the effect (µm).
 
-Usage: ``scripts/calibrate_sim.py [--json] [--preset NAME] [--no-effects]``; prints one JSON object with
+Usage: ``scripts/calibrate_sim.py [--json] [--machine NAME] [--no-effects]``; prints one JSON object with
 ``--json``, a table otherwise.
 """
 
@@ -101,11 +101,11 @@ def calibrate(preset: str, effects: bool = True) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--preset", default="xy_linear_motor", help="machine preset name or TOML path")
+    parser.add_argument("--machine", default="xy_linear_motor", help="machine: a bundled name or a TOML file")
     parser.add_argument("--no-effects", action="store_true", help="skip the effect-by-effect table")
     args = parser.parse_args(argv)
     sys.path.insert(0, str(ROOT))
-    res = calibrate(args.preset, effects=not args.no_effects)
+    res = calibrate(args.machine, effects=not args.no_effects)
     if args.json:
         print(json.dumps(res))
         return 0

@@ -1,6 +1,6 @@
 """Reproduce the second paper's Tables II–IV and the §V-E robustness study on the simulated feed drive.
 
-    python scripts/reproduce_feedforward.py [--json] [--cache DIR] [--seed N] [--preset NAME] [--ideal NAME|none]
+    python scripts/reproduce_feedforward.py [--json] [--cache DIR] [--seed N] [--machine NAME] [--ideal NAME|none]
 
 Identifies the hybrid model (sweeps → LRM → G_m; constant-velocity runs → GP), designs the robust feedforward
 by both methods (``mu``: the paper's structured μ-synthesis; ``frf``: the worst case over the measured FRFs),
@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--cache", default="models/feedforward", help="directory of the cached model and designs")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--preset", default="ball_screw_feed_drive", help="feed-drive preset name or TOML path")
+    ap.add_argument("--machine", default="ball_screw_feed_drive", help="feed-drive machine: a bundled name or a TOML file")
     ap.add_argument(
         "--ideal", default="ball_screw_feed_drive_ideal", help="second drive for Table IV (preset name, or none)"
     )
@@ -137,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         ideal = None if args.ideal.lower() == "none" else FeedDrive(args.ideal)
-        result = pipeline.reproduce(FeedDrive(args.preset), args.cache, args.seed, progress=not args.json, ideal=ideal)
+        result = pipeline.reproduce(FeedDrive(args.machine), args.cache, args.seed, progress=not args.json, ideal=ideal)
     except PrecompError as exc:
         print(f"reproduce_feedforward: error: {exc}", file=sys.stderr)
         return 2

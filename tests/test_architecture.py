@@ -56,7 +56,8 @@ def test_the_reference_rate_is_defined_once_in_trajectory():
     square = Contour([[0.0, 0.0], [0.01, 0.0], [0.01, 0.01], [0.0, 0.01]], name="square")
     assert ContourProblem.create(square, Limits.from_values([-0.1, 0.1], 1.0, 10.0), 1.0).rate_hz == DEFAULT_RATE_HZ
     assert baseline(square, 1.0).rate_hz == DEFAULT_RATE_HZ
-    # no configuration key or keyword default restates 400 Hz
-    keys = [p for p in PACKAGE.rglob("*.toml") if re.search(r"^rate_hz\s*=\s*400", p.read_text(), re.M)]
+    # no configuration key or keyword default restates 400 Hz (a machine-file template is the user's to fill in)
+    tomls = [p for p in PACKAGE.rglob("*.toml") if p.parent.name != "templates"]
+    keys = [p for p in tomls if re.search(r"^rate_hz\s*=\s*400", p.read_text(), re.M)]
     defaults = [p for p in PACKAGE.rglob("*.py") if re.search(r"rate_hz: float = 400", p.read_text())]
     assert keys == [] and defaults == []

@@ -49,7 +49,7 @@ OPTION_FLAGS: dict[str, tuple[str, str]] = {
     "scheduler": ("scheduler", "--scheduler"),
     "baseline_factors": ("baseline_factors", "--baseline-factors"),
     "contour": ("contour", "--contour"),
-    "preset": ("preset", "--preset"),
+    "machine": ("machine", "--machine"),
     "run": ("run", "--run"),
 }
 

@@ -36,6 +36,19 @@ PLOT_SUFFIXES = (".png", ".pdf", ".svg")
 _PSEUDO = (Path("/proc"), Path("/sys"), Path("/dev"))
 
 
+def add_machine_option(parser: argparse.ArgumentParser, default: str) -> None:
+    """The ``--machine NAME|FILE.toml`` option every command that needs a machine takes; ``default`` says what
+    it falls back to."""
+    from precomp.machine.presets import bundled_presets
+
+    parser.add_argument(
+        "--machine",
+        default=None,
+        metavar="NAME|FILE.toml",
+        help=f"the machine: a bundled one ({', '.join(bundled_presets())}) or a machine file (default: {default})",
+    )
+
+
 def print_json(obj: Any) -> None:
     """Print exactly one JSON object on stdout."""
     json.dump(obj, sys.stdout, indent=None, separators=(", ", ": "))
@@ -189,3 +202,24 @@ def _not_an_input(p: Path, flag: str, inputs: Iterable[Any]) -> None:
             continue
         if os.path.realpath(given) == real:
             raise PrecompError(f"{flag}: {p} is also an input of this command; writing it would overwrite it")
+
+
+# --------------------------------------------------------------------------- inputs and parsed options
+
+
+def input_files(paths: Iterable[str | os.PathLike], what: str) -> None:
+    """Each path is an existing regular file; the first that is not is named."""
+    for given in paths:
+        p = Path(given)
+        if not p.exists():
+            raise PrecompError(f"{what} {p}: no such file")
+        if not p.is_file():
+            raise PrecompError(f"{what} {p}: is not a file")
+
+
+def parsed(flag: str, parse: Any, *values: Any) -> Any:
+    """``parse(*values)``, its PrecompError prefixed with ``flag`` (the library's parsers do not know the flags)."""
+    try:
+        return parse(*values)
+    except PrecompError as exc:
+        raise PrecompError(f"{flag}: {exc}") from None

@@ -10,11 +10,11 @@ from typing import Any
 from precomp.cli import _common as check
 from precomp.cli._common import print_json
 from precomp.errors import PrecompError
+from precomp.ident.bundle import ModelBundle
 from precomp.ident.io import default_models_dir, expand_data_paths, machine_info, machine_of_runs, model_metadata
 from precomp.ident.lti import SubspaceIdentifier
 from precomp.ident.validate import validate_models
 from precomp.logs import read_run
-from precomp.machine import load_machine
 from precomp.workflows.generations import train
 
 
@@ -42,11 +42,7 @@ def _register_identify(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", type=Path, required=True, help="model file to write (e.g. models/lti.json)")
     p.add_argument("--order", type=int, default=None, help="state dimension (default 4)")
     p.add_argument("--horizon", type=int, default=None, help="past/future block rows in samples (default 20)")
-    p.add_argument(
-        "--preset",
-        default=None,
-        help="machine preset (name or TOML) the data come from; default: the one recorded in the runs",
-    )
+    check.add_machine_option(p, "the one recorded in the runs")
     p.add_argument("--feedthrough", action="store_true", help="estimate a direct feedthrough D (default D = 0)")
     p.add_argument(
         "--refine",
@@ -69,12 +65,13 @@ def cmd_identify(args: argparse.Namespace) -> int:
     check.output_file(args.output, "-o", (".json",), inputs=paths)
     runs = [read_run(p) for p in tqdm(paths, desc="reading", unit="file", disable=args.no_progress, file=sys.stderr)]
     machine = machine_of_runs(runs)
-    if args.preset is not None:
-        given = machine_info(args.preset)
+    if args.machine is not None:
+        given = machine_info(args.machine)
         if machine["preset_hash"] is not None and machine["preset_hash"] != given["preset_hash"]:
             raise PrecompError(
-                f"the runs were made on preset {machine['machine']} (hash {machine['preset_hash']}), "
-                f"not {given['machine']} (hash {given['preset_hash']})"
+                f"the runs were made on machine {machine['machine']} (hash {machine['preset_hash']}), "
+                f"not {given['machine']} (hash {given['preset_hash']})",
+                option="machine",
             )
         machine = given
     options: dict[str, Any] = {"progress": not args.no_progress}
@@ -161,7 +158,7 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
         default=1,
         help="training -> optimization -> retraining cycles (the paper's 3.3.2; > 1 needs precomp.optimize)",
     )
-    p.add_argument("--preset", default=None, help="machine preset for the generations' runs (default: the data's)")
+    check.add_machine_option(p, "the one recorded in the runs")
     p.add_argument(
         "--initial-models",
         type=Path,
@@ -184,7 +181,7 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
     )
     v.add_argument("--models", type=Path, default=None, help="model folder (default: the shipped models/)")
     v.add_argument("--data", type=Path, nargs="+", default=None, help="the runs the models were trained on")
-    v.add_argument("--preset", default=None, help="machine preset (default: the one recorded in the models)")
+    check.add_machine_option(v, "the one the models were made for")
     v.add_argument("--json", action="store_true", help="print one JSON object")
     v.add_argument("--no-progress", action="store_true", help="no progress bars")
     v.set_defaults(func=cmd_validate_models)
@@ -203,7 +200,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         args.output,
         axes=axes,
         generations=args.generations,
-        preset=args.preset,
+        preset=args.machine,
         progress=not args.no_progress,
         workers=args.workers,
         initial_models=args.initial_models,
@@ -243,10 +240,8 @@ def cmd_validate_models(args: argparse.Namespace) -> int:
     """``precomp validate-models [--json]``."""
     if args.models is not None and not args.models.is_dir():
         raise PrecompError(f"--models: {args.models}: no such model folder")
-    machine = None
-    if args.preset is not None:
-        machine = load_machine(args.preset)
     folder = args.models or default_models_dir()
+    machine, _ = ModelBundle.load_with_machine(folder, args.machine, require_lti=False)
     report = validate_models(folder, machine=machine, data=args.data, progress=not args.no_progress)
     if args.json:
         print_json(report)

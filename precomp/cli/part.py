@@ -8,6 +8,7 @@ import sys
 from precomp.cli import _common as check
 from precomp.cli._common import PLOT_SUFFIXES, mm_pair, print_json, resolve_part
 from precomp.evaluate import baseline_for_part, evaluate_run
+from precomp.machine.presets import DEFAULT_PRESET, load_preset, preset_limits, preset_rate_hz
 from precomp.trajectory import save
 
 
@@ -19,14 +20,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         description=(
             "Write the paper's non-optimized reference r(t) = Xi(t*S/T) for one contour of a part: constant "
             "progress speed, from rest at the contour's first point, one lap in --time seconds. Checked against "
-            "the default machine's limits: leaving the workspace is an error; velocity or acceleration above "
+            "the machine's limits (--machine): leaving the workspace is an error; velocity or acceleration above "
             "the limits gives one warning (the machine's setpoint limiter will act)."
         ),
     )
     p.add_argument("part", metavar="PART.svg", help="SVG part file (or the name of a bundled geometry)")
     p.add_argument("--time", dest="time_s", type=float, required=True, metavar="T_s", help="duration in s")
     p.add_argument("-o", "--output", required=True, metavar="REF.csv|.npz", help="where to write the reference")
-    p.add_argument("--rate-hz", type=float, default=400.0, help="sample rate in Hz (default: 400)")
+    p.add_argument("--rate-hz", type=float, default=None, help="sample rate in Hz (default: the machine's, 400)")
+    check.add_machine_option(p, DEFAULT_PRESET)
     p.add_argument(
         "--origin",
         type=mm_pair,
@@ -75,10 +77,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_baseline(args: argparse.Namespace) -> int:
     """Write the baseline reference, warn once on velocity/acceleration limits, print a summary."""
-    check.samples(args.time_s, args.rate_hz)
+    machine = load_preset(args.machine or DEFAULT_PRESET)  # the file only: its limits and rate, nothing simulated
+    rate_hz = preset_rate_hz(machine) if args.rate_hz is None else args.rate_hz
+    check.samples(args.time_s, rate_hz)
     check.at_least(args.contour, 0, "--contour")
     check.output_file(args.output, "-o", (".csv", ".npz"), inputs=[args.part])
-    traj = baseline_for_part(resolve_part(args.part), args.time_s, args.rate_hz, args.origin, args.contour)
+    limits = preset_limits(machine)
+    traj = baseline_for_part(resolve_part(args.part), args.time_s, rate_hz, args.origin, args.contour, limits)
     save(traj, args.output)
     warnings = traj.meta.get("limit_warnings", [])
     if warnings:

@@ -44,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tol-um", type=float, default=None, metavar="MU", help="contour tolerance in µm (default 20)")
     p.add_argument("--models", default=None, metavar="DIR", help="model directory (default: the shipped models)")
     p.add_argument("--seed", type=int, default=None, metavar="N", help="seed of every cell (default 0)")
-    p.add_argument("--preset", default=None, metavar="NAME|TOML", help="machine preset of the baseline runs")
+    check.add_machine_option(p, "sweep.toml [sweep] preset")
     p.add_argument(
         "--baseline-factors",
         default=None,
@@ -81,7 +81,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         seed=args.seed,
         tol_m=None if args.tol_um is None else args.tol_um * 1e-6,
         models_dir=args.models,
-        preset=args.preset,
+        preset=args.machine,
         baseline_factors=factors,
     )
     plot = plot_sweep(result) if args.plot and result.rows else None

@@ -1165,7 +1165,7 @@ def save_models(
 
     out = Path(out_dir)
     first = next(iter(models.values()))
-    machine = {"machine": first.meta.get("machine"), "preset_hash": first.meta.get("preset_hash")}
+    machine = {k: first.meta.get(k) for k in ("machine", "preset_hash", "machine_file")}
     common = model_metadata(machine, data, **extra)
     per_axis: dict[str, Any] = {}
     for axis, model in models.items():

@@ -15,8 +15,16 @@ import numpy as np
 
 from precomp.errors import PrecompError
 from precomp.ident.ann import AxisModel, state_checksum
-from precomp.ident.io import check_machine, default_models_dir, machine_info, read_metadata, write_metadata
+from precomp.ident.io import (
+    check_machine,
+    default_models_dir,
+    machine_info,
+    machine_of_models,
+    read_metadata,
+    write_metadata,
+)
 from precomp.ident.lti import LTIModel
+from precomp.machine import Machine, load_machine
 
 MODEL_FILES = "lti.json, ann_<axis>.pt, metadata.json"
 
@@ -66,8 +74,31 @@ class ModelBundle:
         if len(set(rates.values())) != 1:
             listed = ", ".join(f"{a} {r:g} Hz" for a, r in rates.items())
             raise PrecompError(f"{folder}: the axis models were made at different reference rates ({listed})")
+        declared = getattr(machine, "preset", {}).get("machine", {}).get("rate_hz")
+        if declared is not None and abs(float(declared) - rates[axes[0]]) > 1e-9 * float(declared):
+            raise PrecompError(
+                f"{folder}: models made at {rates[axes[0]]:g} Hz, but {machine.name} takes references at "
+                f"{float(declared):g} Hz ([machine] rate_hz)"
+            )
         info = machine_info(machine)
         return cls(lti, ann, axes, rates[axes[0]], info["machine"], info["preset_hash"], folder)
+
+    @classmethod
+    def load_with_machine(
+        cls, models_dir: str | Path | None, machine: str | Path | Machine | None = None, require_lti: bool = True
+    ) -> tuple[Machine, ModelBundle]:
+        """The machine and the models of ``models_dir``: ``machine`` (a name, a machine file or a Machine) where
+        given, else the machine the models were made for (recorded in their metadata); models made for another
+        machine than the one named are refused in one line naming both."""
+        folder = Path(models_dir) if models_dir is not None else default_models_dir()
+        if machine is None:
+            meta_path = folder / "metadata.json"
+            if not meta_path.is_file():
+                raise PrecompError(f"{folder}: no models here (expected {MODEL_FILES})")
+            chosen = load_machine(machine_of_models(read_metadata(meta_path), str(meta_path)))
+        else:
+            chosen = machine if isinstance(machine, Machine) else load_machine(machine)
+        return chosen, cls.load(folder, chosen, require_lti)
 
     @property
     def sequence_models(self) -> tuple[AxisModel, ...]:

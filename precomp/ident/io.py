@@ -2,10 +2,11 @@
 
 Every model carries a flat metadata dict with at least::
 
-    {"machine": preset name, "preset_hash": preset_hash(preset), "dataset_hash": ..., "precomp_version": ...}
+    {"machine": machine name, "preset_hash": preset_hash(machine file), "dataset_hash": ..., "precomp_version": ...}
 
-(the same ``machine`` / ``preset_hash`` keys as a run's meta). :func:`check_machine` refuses a
-model whose preset hash differs from the machine it is used with.
+(the same ``machine`` / ``preset_hash`` keys as a run's meta) and, where the runs carried it, the machine file
+itself (``machine_file``), so that :func:`machine_of_models` can rebuild the machine a model folder was made for.
+:func:`check_machine` refuses a model whose hash differs from the machine it is used with.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import precomp
 from precomp import __version__
 from precomp._files import atomic_write
 from precomp.errors import PrecompError
-from precomp.machine.presets import load_preset, preset_hash
+from precomp.machine.presets import bundled_presets, check_preset, load_preset, preset_hash
 
 if TYPE_CHECKING:
     from precomp.logs import Run
@@ -52,16 +53,21 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     return obj
 
 
-def machine_info(machine_or_preset: Any) -> dict[str, str]:
-    """``{"machine": name, "preset_hash": hash}`` of a Machine, a parsed preset dict, or a preset name/path."""
+def machine_info(machine_or_preset: Any) -> dict[str, Any]:
+    """``{"machine": name, "preset_hash": hash, "machine_file": dict}`` of a Machine, a parsed machine file, or a
+    machine name/path."""
     if hasattr(machine_or_preset, "preset_hash") and hasattr(machine_or_preset, "name"):
-        return {"machine": str(machine_or_preset.name), "preset_hash": str(machine_or_preset.preset_hash)}
+        return {
+            "machine": str(machine_or_preset.name),
+            "preset_hash": str(machine_or_preset.preset_hash),
+            "machine_file": getattr(machine_or_preset, "preset", None),
+        }
     preset = machine_or_preset if isinstance(machine_or_preset, dict) else load_preset(machine_or_preset)
     try:
         name = str(preset["machine"]["name"])
     except (KeyError, TypeError):
-        raise PrecompError("machine preset has no [machine] name") from None
-    return {"machine": name, "preset_hash": preset_hash(preset)}
+        raise PrecompError("machine file has no [machine] name") from None
+    return {"machine": name, "preset_hash": preset_hash(preset), "machine_file": preset}
 
 
 def check_machine(meta: dict[str, Any], machine_or_preset: Any) -> None:
@@ -75,17 +81,18 @@ def check_machine(meta: dict[str, Any], machine_or_preset: Any) -> None:
     if digest is None:
         raise PrecompError(
             f"model made for an unknown machine (no preset hash recorded), this machine is "
-            f"{this['machine']} (hash {this['preset_hash']}); identify it with --preset"
+            f"{this['machine']} (hash {this['preset_hash']}); identify it with --machine"
         )
     if digest != this["preset_hash"]:
         raise PrecompError(
-            f"model made for preset {name} (hash {digest}), this machine is "
-            f"{this['machine']} (hash {this['preset_hash']}); rebuild the model for this machine"
+            f"models made for machine {name} (hash {digest}), not for {this['machine']} "
+            f"(hash {this['preset_hash']}); use that machine's models, or train models for this one"
         )
 
 
 def machine_of_runs(runs: Sequence[Run]) -> dict[str, Any]:
-    """``{"machine": name, "preset_hash": hash}`` shared by all runs (None for runs without them).
+    """``{"machine": name, "preset_hash": hash, "machine_file": dict or None}`` shared by all runs (None for runs
+    without them); ``machine_file`` is the machine file the runs carry (``meta["preset"]``) when its hash agrees.
 
     Runs from different machines (or presets) are refused: one model describes one machine.
     """
@@ -94,7 +101,30 @@ def machine_of_runs(runs: Sequence[Run]) -> dict[str, Any]:
         listed = ", ".join(f"{n} ({h})" for n, h in sorted(found, key=str))
         raise PrecompError(f"the runs come from different machines or presets: {listed}")
     name, digest = found.pop() if found else (None, None)
-    return {"machine": name, "preset_hash": digest}
+    files = [r.meta.get("preset") for r in runs]
+    described = files[0] if files and isinstance(files[0], dict) and preset_hash(files[0]) == digest else None
+    return {"machine": name, "preset_hash": digest, "machine_file": described}
+
+
+def machine_of_models(meta: dict[str, Any], where: str) -> dict[str, Any]:
+    """The machine file a model folder's metadata ``meta`` (read from ``where``) was made for: the one it carries,
+    else the bundled machine of that name and hash; refused (naming the machine) where neither is there."""
+    name, digest = meta.get("machine"), meta.get("preset_hash")
+    described = meta.get("machine_file")
+    if isinstance(described, dict) and preset_hash(described) == digest:
+        check_preset(described, f"{where}: machine_file")
+        return described
+    if isinstance(name, str) and name in bundled_presets():
+        bundled = load_preset(name)
+        if preset_hash(bundled) == digest:
+            return bundled
+    if not name:
+        raise PrecompError(f"{where}: the models record no machine; name it with --machine", option="machine")
+    raise PrecompError(
+        f"{where}: the models were made for machine {name} (hash {digest}), which is not bundled and not recorded "
+        f"with them; name its file with --machine FILE.toml",
+        option="machine",
+    )
 
 
 def dataset_hash(paths: Iterable[str | Path]) -> str:
@@ -114,11 +144,14 @@ def dataset_hash(paths: Iterable[str | Path]) -> str:
 
 
 def model_metadata(machine: dict[str, Any], data_paths: Iterable[str | Path] = (), **extra: Any) -> dict[str, Any]:
-    """The common metadata of a model: machine name + preset hash, data-set hash, precomp version, ``extra``."""
+    """The common metadata of a model: machine name + preset hash (and the machine file where known), data-set
+    hash, precomp version, ``extra``."""
     paths = list(data_paths)
+    described = machine.get("machine_file")
     return {
         "machine": machine.get("machine"),
         "preset_hash": machine.get("preset_hash"),
+        **({"machine_file": described} if isinstance(described, dict) else {}),
         "dataset_hash": dataset_hash(paths) if paths else None,
         "n_files": len(paths),
         "precomp_version": __version__,

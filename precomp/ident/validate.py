@@ -21,8 +21,8 @@ from precomp.errors import PrecompError
 from precomp.geometry import bundled_geometry, load_part
 from precomp.ident.ann import read_runs
 from precomp.ident.bundle import ModelBundle
-from precomp.ident.io import expand_data_paths, read_metadata
-from precomp.machine import load_machine, setpoints
+from precomp.ident.io import expand_data_paths
+from precomp.machine import setpoints
 from precomp.trajectory import baseline
 
 CONFIG_PATH = Path(__file__).with_name("validate.toml")
@@ -157,18 +157,19 @@ def validate_models(
 ) -> dict[str, Any]:
     """Table 2a: ``{"validation": {"lti", "ann"}, "geometries": {"lti", "ann"}, ...}`` (µm per axis).
 
-    ``machine``: a Machine (default: the preset recorded in the ANN metadata). "validation" needs
+    ``machine``: a Machine or a machine name/file (default: the machine the models were made for). "validation" needs
     ``data`` (the folders the models were trained from); without it the ANN's figures recorded at
     training time are given and the LTI's are null. "geometries" is a_max 1 (the paper's headline
     column); "geometries_by_amax" and "parts" hold every cell.
     """
     folder = Path(models_dir)
-    if machine is None:
-        meta = read_metadata(folder / "metadata.json")
-        if not meta.get("machine"):
-            raise PrecompError(f"{folder}: the models record no machine preset; name the machine", option="preset")
-        machine = load_machine(meta["machine"])
-    models = ModelBundle.load(folder, machine, require_lti=False)
+    machine, models = ModelBundle.load_with_machine(folder, machine, require_lti=False)
+    if not machine.can_run:
+        raise PrecompError(
+            f"{machine.name} is an external machine: validate-models runs the test parts' baselines on the machine;"
+            " import runs of them and use `precomp evaluate`",
+            option="machine",
+        )
     if data:
         validation = validation_split(models, data, progress)
     else:

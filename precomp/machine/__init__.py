@@ -1,7 +1,8 @@
-"""What runs a reference: the machine interface, the simulated XY stage, presets, parallel runs.
+"""What runs a reference: the machine interface, machine files, the simulated machines, parallel runs.
 
-``load_machine(preset)`` builds the machine a preset describes (``[machine] kind``);
-``run_many`` runs many (reference, seed) pairs on worker processes.
+``load_machine(NAME|FILE.toml)`` builds the machine a machine file describes (``[machine] kind``: a simulated
+one, or ``external``, a real machine precomp only describes); ``run_many`` runs many (reference, seed) pairs on
+worker processes.
 """
 
 from __future__ import annotations
@@ -16,16 +17,15 @@ import numpy as np
 from precomp._workers import worker_pool
 from precomp.errors import PrecompError
 from precomp.machine.base import Machine
-from precomp.machine.presets import DEFAULT_PRESET, load_preset, preset_hash
+from precomp.machine.external import ExternalMachine
+from precomp.machine.presets import DEFAULT_PRESET, KINDS, check_preset, load_preset, preset_hash
 
 if TYPE_CHECKING:
     from precomp.logs import Run
     from precomp.machine.simulated_stage import SimulatedStage
     from precomp.trajectory import Trajectory
 
-__all__ = ["DEFAULT_PRESET", "Machine", "SimulatedStage", "load_machine", "run_many", "setpoints"]
-
-KINDS = ("simulated_stage", "feed_drive")
+__all__ = ["DEFAULT_PRESET", "ExternalMachine", "Machine", "SimulatedStage", "load_machine", "run_many", "setpoints"]
 
 
 # The simulated machines are imported where they are built: their kernels import numba, which takes seconds.
@@ -40,18 +40,28 @@ def __getattr__(name: str) -> Any:
 
 
 def load_machine(preset_name_or_path: str | Path | dict[str, Any] = DEFAULT_PRESET) -> Machine:
-    """The machine described by a bundled preset name, a TOML path or an already-parsed preset dict."""
-    preset = preset_name_or_path if isinstance(preset_name_or_path, dict) else load_preset(preset_name_or_path)
-    kind = preset.get("machine", {}).get("kind")
-    if kind == "simulated_stage":
-        from precomp.machine.simulated_stage import SimulatedStage
+    """The machine described by a bundled machine name, a TOML path or an already-parsed machine dict."""
+    if isinstance(preset_name_or_path, dict):
+        preset = preset_name_or_path
+        check_preset(preset)
+    else:
+        preset = load_preset(preset_name_or_path)
+    kind = preset["machine"]["kind"]
+    try:
+        if kind == "simulated_stage":
+            from precomp.machine.simulated_stage import SimulatedStage
 
-        return SimulatedStage(preset)
-    if kind == "feed_drive":
-        from precomp.machine.feed_drive import FeedDrive
+            return SimulatedStage(preset)
+        if kind == "feed_drive":
+            from precomp.machine.feed_drive import FeedDrive
 
-        return FeedDrive(preset)
-    raise PrecompError(f"machine preset kind {kind!r} is not supported (known: {', '.join(KINDS)})")
+            return FeedDrive(preset)
+        if kind == "external":
+            return ExternalMachine(preset)
+    except (KeyError, TypeError, ValueError, IndexError) as exc:  # a simulated kind's own tables, checked as built
+        detail = f"missing key {exc}" if isinstance(exc, KeyError) else str(exc)
+        raise PrecompError(f"machine {preset['machine']['name']}: not a valid {kind} description ({detail})") from None
+    raise PrecompError(f"machine kind {kind!r} is not supported (known: {', '.join(KINDS)})")
 
 
 _CACHE: dict[str, Machine] = {}

@@ -5,9 +5,11 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from precomp import __version__
 from precomp.errors import LimitViolation
-from precomp.machine.presets import load_preset, preset_hash, preset_limits
+from precomp.machine.presets import check_preset, load_preset, preset_hash, preset_jerk, preset_limits, preset_rate_hz
 from precomp.trajectory import DEFAULT_RATE_HZ, Limits, Trajectory, Violation, check_limits
 
 if TYPE_CHECKING:
@@ -15,7 +17,7 @@ if TYPE_CHECKING:
 
 
 class Machine(ABC):
-    """A machine configured by a preset (a TOML table tree).
+    """A machine described by a machine file (a TOML table tree; see :mod:`precomp.machine.presets`).
 
     ``run(reference, seed)`` executes a reference trajectory and returns a
     :class:`~precomp.logs.Run` with the measured position on the reference's grid.
@@ -26,10 +28,43 @@ class Machine(ABC):
 
     #: lowest reference sample rate the machine accepts, Hz
     min_reference_rate_hz: float = DEFAULT_RATE_HZ
+    #: whether precomp can run references on it (False for a real machine it only describes)
+    can_run: bool = True
 
     def __init__(self, preset: str | dict[str, Any]) -> None:
-        self.preset: dict[str, Any] = load_preset(preset) if isinstance(preset, str) else preset
+        if isinstance(preset, str):
+            self.preset: dict[str, Any] = load_preset(preset)
+        else:
+            check_preset(preset)
+            self.preset = preset
         self.limits: Limits = preset_limits(self.preset)
+
+    @property
+    def kind(self) -> str:
+        """The machine file's ``[machine] kind``."""
+        return str(self.preset["machine"]["kind"])
+
+    @property
+    def rate_hz(self) -> float:
+        """The rate (Hz) at which the machine takes reference samples (``[machine] rate_hz``, default 400)."""
+        return preset_rate_hz(self.preset)
+
+    @property
+    def jerk_m_s3(self) -> np.ndarray | None:
+        """Jerk limit per axis (m/s³) where the machine file gives one, else None."""
+        return preset_jerk(self.preset)
+
+    @property
+    def motor(self) -> dict[str, list[float]]:
+        """What the machine file says of the motors (``[motor]``: ``magnet_pitch_m``, ``pole_pair_period_m``, per
+        axis, m); empty where it says nothing."""
+        n = len(self.axes)
+        table = self.preset.get("motor", {})
+        return {
+            k: np.broadcast_to(np.asarray(v, dtype=float), (n,)).tolist()
+            for k, v in table.items()
+            if k != "description"
+        }
 
     @property
     def name(self) -> str:

@@ -177,7 +177,12 @@ def train(
             meta = save_models(models, out, paths, generation=gen, generations=generations)
             models_dir = out
         if gen < generations:
-            machine = load_machine(preset or recorded["machine"])
+            machine = load_machine(preset or recorded["machine_file"] or recorded["machine"])
+            if not machine.can_run:
+                raise PrecompError(
+                    f"{machine.name} is an external machine: the training generations run parts on the machine",
+                    option="generations",
+                )
             seed = int(options.get("seed", load_defaults().training.seed))
             gen_dir = out / f"generation_{gen}"
             paths = paths + optimize_and_collect(models_dir, gen_dir, machine, gen, seed, progress, workers=workers)

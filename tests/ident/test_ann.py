@@ -352,7 +352,7 @@ def test_model_for_another_preset_is_refused(tmp_path):
     ann.save_models(models, tmp_path, [])
     path = tmp_path / "ann_x.pt"
     assert ann.AxisModel.load(path, machine=preset).meta["preset_hash"] == _machine_meta(preset)["preset_hash"]
-    with pytest.raises(PrecompError, match="model made for preset xy_linear_motor"):
+    with pytest.raises(PrecompError, match="models made for machine xy_linear_motor"):
         ann.AxisModel.load(path, machine=other)
 
 

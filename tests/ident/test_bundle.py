@@ -101,7 +101,7 @@ def test_resized_or_nan_tensor_without_checksums_is_refused(folder: Path) -> Non
 def test_model_for_another_machine_is_refused(folder: Path) -> None:
     from precomp.machine import load_machine
 
-    with pytest.raises(PrecompError, match="ann_x.pt|model made for"):
+    with pytest.raises(PrecompError, match="ann_x.pt|models made for"):
         ModelBundle.load(folder, load_machine("ball_screw_feed_drive"))
 
 

@@ -199,7 +199,7 @@ def test_model_for_another_preset_is_refused(tmp_path, true_model):
     meta = mio.model_metadata(mio.machine_info(preset))
     mio.check_machine(meta, preset)  # the same machine passes
     mio.check_machine(meta, "xy_linear_motor")
-    with pytest.raises(PrecompError, match=r"model made for preset xy_linear_motor \(hash .*\), this machine is other"):
+    with pytest.raises(PrecompError, match=r"models made for machine xy_linear_motor \(hash .*\), not for other"):
         mio.check_machine(meta, other)
     with pytest.raises(PrecompError, match="unknown machine"):
         mio.check_machine({"machine": None, "preset_hash": None}, preset)

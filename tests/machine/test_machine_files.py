@@ -1,0 +1,166 @@
+"""A machine is a file: bundled and external machine files, their checks, ``precomp machine new|show``,
+``--machine`` on the commands, and the models' machine as the default."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from precomp.cli import main
+from precomp.errors import LimitViolation, PrecompError
+from precomp.ident.bundle import ModelBundle
+from precomp.ident.io import machine_of_models
+from precomp.machine import ExternalMachine, load_machine
+from precomp.machine.presets import TEMPLATE, bundled_presets, check_preset, load_preset, preset_hash
+from precomp.trajectory import Trajectory
+
+EXTERNAL = tomllib.loads(TEMPLATE.read_text(encoding="utf-8"))
+
+
+def one_error_line(capsys, argv: list[str]) -> str:
+    """``main(argv)`` exits 2 with exactly one ``precomp: error:`` line on stderr; returns it."""
+    status = main([str(a) for a in argv])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and len(err) == 1 and err[0].startswith("precomp: error: "), err
+    return err[0]
+
+
+@pytest.mark.parametrize("name", bundled_presets())
+def test_every_bundled_machine_file_loads_and_keeps_its_name(name: str) -> None:
+    preset = load_preset(name)
+    assert preset["machine"]["name"] == name
+
+
+def test_a_second_simulated_xy_machine_is_bundled_and_differs() -> None:
+    xy = [n for n in bundled_presets() if load_preset(n)["machine"]["kind"] == "simulated_stage"]
+    assert len(xy) >= 2
+    assert len({preset_hash(load_preset(n)) for n in xy}) == len(xy)
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        (lambda p: p.pop("machine"), "no [machine] table"),
+        (lambda p: p["machine"].update(kind="robot"), "kind 'robot' is not known"),
+        (lambda p: p["machine"].update(axes=["x", "x"]), "distinct axis names"),
+        (lambda p: p["machine"].update(rate_hz=-1.0), "rate_hz: must be positive"),
+        (lambda p: p["limits"].update(workspace_m=[[0.1, -0.1], [-0.1, 0.1]]), "min < max"),
+        (lambda p: p["limits"].update(velocity_m_s=[0.5, "fast"]), "velocity_m_s: expected"),
+        (lambda p: p["limits"].update(acceleration_m_s2=0.0), "acceleration_m_s2: must be positive"),
+        (lambda p: p["limits"].update(jerk_m_s3=float("nan")), "jerk_m_s3: expected finite"),
+        (lambda p: p["motor"].update(pitch=0.004), "[motor] pitch: unknown key"),
+    ],
+)
+def test_a_malformed_machine_file_is_refused_in_one_line(change, needle: str) -> None:
+    preset = json.loads(json.dumps(EXTERNAL))
+    change(preset)
+    with pytest.raises(PrecompError, match=None) as info:
+        check_preset(preset, "my.toml")
+    assert needle in str(info.value) and "\n" not in str(info.value)
+
+
+def test_a_simulated_file_missing_a_table_is_one_line(tmp_path: Path) -> None:
+    text = (Path(load_preset.__code__.co_filename).with_name("presets") / "xy_linear_motor.toml").read_text()
+    broken = tmp_path / "broken.toml"
+    broken.write_text(text.replace("[friction]", "[friktion]"), encoding="utf-8")
+    with pytest.raises(PrecompError, match="not a valid simulated_stage description .*friction"):
+        load_machine(broken)
+
+
+def test_an_external_machine_is_described_not_driven() -> None:
+    machine = load_machine(dict(EXTERNAL))
+    assert isinstance(machine, ExternalMachine) and not machine.can_run
+    assert machine.rate_hz == 400.0
+    np.testing.assert_allclose(machine.jerk_m_s3, [2000.0, 2000.0])
+    assert machine.motor == {"magnet_pitch_m": [0.004, 0.004], "pole_pair_period_m": [0.024, 0.024]}
+    t = np.arange(200) / 400.0
+    ref = Trajectory(np.column_stack([0.01 * t, 0 * t]), rate_hz=400.0)
+    assert machine.check(ref) == []
+    with pytest.raises(PrecompError, match="external machine: precomp cannot run it"):
+        machine.run(ref)
+    with pytest.raises(LimitViolation, match="takes references at 400 Hz"):
+        machine.check(Trajectory(ref.r, rate_hz=1000.0))
+    with pytest.raises(LimitViolation, match="position limit"):
+        machine.check(Trajectory(ref.r + 0.2, rate_hz=400.0))
+
+
+def test_machine_new_writes_a_template_that_loads_and_never_overwrites(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "my_stage.toml"
+    assert main(["machine", "new", str(out)]) == 0
+    preset = load_preset(out)
+    assert preset["machine"] == {**EXTERNAL["machine"], "name": "my_stage"}
+    assert "#" in out.read_text()  # commented
+    before = out.read_bytes()
+    assert "exists" in one_error_line(capsys, ["machine", "new", out])
+    assert out.read_bytes() == before
+
+
+def test_machine_new_from_a_bundled_machine_renames_it(tmp_path: Path) -> None:
+    out = tmp_path / "copy.toml"
+    assert main(["machine", "new", str(out), "--from", "xy_linear_motor", "--name", "our_stage"]) == 0
+    copy, original = load_preset(out), load_preset("xy_linear_motor")
+    assert copy["machine"]["name"] == "our_stage"
+    assert {k: v for k, v in copy.items() if k != "machine"} == {k: v for k, v in original.items() if k != "machine"}
+    assert preset_hash(copy) != preset_hash(original)
+
+
+def test_machine_show_prints_what_precomp_uses(tmp_path: Path, capsys) -> None:
+    assert main(["machine", "show", "xy_heavy_gantry", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["name"] == "xy_heavy_gantry" and info["can_run"] and info["rate_hz"] == 400.0
+    assert info["limits"]["x"]["workspace_mm"] == [-250.0, 250.0]
+    assert info["hash"] == preset_hash(load_preset("xy_heavy_gantry"))
+    out = tmp_path / "m.toml"
+    main(["machine", "new", str(out)])
+    capsys.readouterr()
+    assert main(["machine", "show", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "kind external" in text and "jerk 2000 m/s³" in text and "cannot drive it" in text
+    assert "unknown machine 'nope'" in one_error_line(capsys, ["machine", "show", "nope"])
+
+
+def test_the_shipped_models_default_to_their_machine_and_refuse_another() -> None:
+    machine, models = ModelBundle.load_with_machine(None)
+    assert machine.name == "xy_linear_motor" and models.machine == "xy_linear_motor"
+    with pytest.raises(PrecompError) as info:
+        ModelBundle.load_with_machine(None, "xy_heavy_gantry")
+    message = str(info.value)
+    assert "xy_linear_motor" in message and "xy_heavy_gantry" in message and "\n" not in message
+
+
+def test_models_carry_their_machine_file_when_it_is_not_bundled() -> None:
+    own = {**EXTERNAL, "machine": {**EXTERNAL["machine"], "name": "lab_stage"}}
+    meta = {"machine": "lab_stage", "preset_hash": preset_hash(own), "machine_file": own}
+    assert machine_of_models(meta, "metadata.json") == own
+    with pytest.raises(PrecompError, match="lab_stage .* not bundled .* --machine FILE.toml"):
+        machine_of_models({"machine": "lab_stage", "preset_hash": "0" * 16}, "metadata.json")
+
+
+def test_optimize_refuses_another_machines_models_in_one_line(capsys) -> None:
+    line = one_error_line(capsys, ["optimize", "letter_r.svg", "--amax", "1", "--machine", "xy_heavy_gantry"])
+    assert "xy_linear_motor" in line and "xy_heavy_gantry" in line
+
+
+def test_run_refuses_an_external_machine_and_writes_nothing(tmp_path: Path, capsys) -> None:
+    machine_file = tmp_path / "ext.toml"
+    main(["machine", "new", str(machine_file)])
+    t = np.arange(401) / 400.0
+    ref = tmp_path / "ref.csv"
+    np.savetxt(ref, np.c_[t, 0.001 * t, 0 * t], delimiter=",", header="t_s,x_m,y_m", comments="", fmt="%.9g")
+    capsys.readouterr()
+    out = tmp_path / "run.mcap"
+    line = one_error_line(capsys, ["run", ref, "-o", out, "--machine", machine_file])
+    assert "external machine" in line and not out.exists()
+
+
+def test_baseline_checks_the_named_machines_workspace(tmp_path: Path, capsys) -> None:
+    # 220 mm off centre: inside the gantry's 250 mm, outside the default machine's 190 mm
+    args = ["baseline", "letter_r.svg", "--time", "2", "--origin", "220,0"]
+    assert main([*args, "-o", str(tmp_path / "a.csv"), "--machine", "xy_heavy_gantry"]) == 0
+    capsys.readouterr()
+    line = one_error_line(capsys, [*args, "-o", tmp_path / "b.csv"])
+    assert "workspace" in line or "outside" in line
