@@ -96,12 +96,30 @@ class PreviewSettings:
     max_rate_hz: float
 
 
+INTERPOLATIONS = ("linear", "cubic")
+
+
+@dataclass(frozen=True)
+class PlanImportSettings:
+    """``logs.toml [plan_import]``: how ``precomp import --plan`` checks and resamples a log of a plan entry.
+
+    ``reference_match_um``: the most (µm) the logged reference may differ from the planned one once aligned (plus
+    one count with ``--units counts:R``); ``max_gap_periods``: the longest step between log samples, in reference
+    sample periods; ``measured_interpolation``: ``"linear"`` or ``"cubic"`` resampling of the measured position.
+    """
+
+    reference_match_um: float
+    max_gap_periods: float
+    measured_interpolation: str
+
+
 @dataclass(frozen=True)
 class LogSettings:
-    """All of ``logs.toml``: the defaults of :func:`write_run`."""
+    """All of ``logs.toml``: the defaults of :func:`write_run` and of importing logs against a plan."""
 
     mcap: McapSettings
     preview: PreviewSettings
+    plan_import: PlanImportSettings
 
     @classmethod
     def load(cls, path: str | Path = CONFIG_PATH) -> LogSettings:
@@ -116,6 +134,14 @@ class LogSettings:
             )
         if self.mcap.block_samples < 1 or self.mcap.chunk_size_bytes < 1 or not self.preview.max_rate_hz > 0:
             raise PrecompError("logs.toml: block_samples, chunk_size_bytes and max_rate_hz must be positive")
+        imp = self.plan_import
+        if not (imp.reference_match_um >= 0 and imp.max_gap_periods > 0):
+            raise PrecompError("logs.toml: [plan_import] needs reference_match_um >= 0 and max_gap_periods > 0")
+        if imp.measured_interpolation not in INTERPOLATIONS:
+            raise PrecompError(
+                f"logs.toml: unknown measured_interpolation {imp.measured_interpolation!r} "
+                f"(use {', '.join(INTERPOLATIONS)})"
+            )
 
 
 @functools.cache

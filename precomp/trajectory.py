@@ -250,7 +250,11 @@ def save(traj: Trajectory, path: str | Path) -> None:
 
 
 def load(path: str | Path) -> Trajectory:
-    """Read a trajectory from CSV (header ``t_s,x_m,y_m``) or NPZ; checks columns, NaN and a uniform grid."""
+    """Read a trajectory from CSV (header ``t_s,x_m,y_m``) or NPZ; checks columns, NaN and a uniform grid.
+
+    A program export (:mod:`precomp.export`) reads as its positions: the CSV's ``tool`` column (0 or 1) and a
+    ``.pvt.csv``'s velocity columns (``vx_m_s``, ``vy_m_s``) are checked for numbers and otherwise not used.
+    """
     path = Path(path)
     if not path.is_file():
         raise PrecompError(f"{path}: no such file")
@@ -261,6 +265,10 @@ def load(path: str | Path) -> Trajectory:
         if axes != AXES_XY:
             missing = [c for c in CSV_HEADER if c not in columns]
             raise PrecompError(f"{path}: missing column(s) {', '.join(missing)} (expected header t_s,x_m,y_m)")
+        tool = columns.get("tool")
+        if tool is not None and np.any((tool != 0) & (tool != 1)):
+            row = int(np.argmax((tool != 0) & (tool != 1))) + 1
+            raise PrecompError(f"{path}: the tool column must hold 0 or 1, got {tool[row - 1]:g} at data row {row}")
         t = columns["t_s"]
         r = np.column_stack([columns[f"{a}_m"] for a in axes])
         meta: dict[str, Any] = {}

@@ -7,6 +7,8 @@
 * ``letter_y.svg``: a held-out part of the same kind (never used while developing the optimizer or the models;
   issue 5's "a part never shown during development"); ``letter_n.svg``, ``letter_s.svg``, ``letter_z.svg``: three
   more, added when the optimizer's last change (stage 1's tolerance band) had been measured, and only run since.
+* ``letter_a.svg`` (a part with a hole) and ``word_on.svg`` (a two-letter word, the o with its hole): parts of
+  several contours, for whole jobs (``precomp optimize`` joins their contours by travel moves into one program).
 * ``airfoil.svg``: the paper's airfoil test case (an Eppler e344 in the paper), rebuilt as an analytic
   NACA 6412 (6 % camber at 40 % chord, 12 % thick, closed trailing edge), chord 150 mm, with a
   rectangular notch cut into the leading edge for the structural spar (paper, Fig. 2c). The surfaces are
@@ -30,6 +32,7 @@ from precomp._files import atomic_write
 from precomp.geometry import _num, glyph_svg, svg_document
 
 LETTERS = ("u", "r", "c", "h", "y", "n", "s", "z")
+JOBS = {"letter_a": "a", "word_on": "on"}  # parts of several contours: file stem -> text
 LETTER_HEIGHT_MM = 40.0
 
 CHORD_MM = 150.0
@@ -118,6 +121,7 @@ def airfoil_svg() -> str:
 def build() -> dict[str, str]:
     """File name → SVG text of every bundled part."""
     files = {f"letter_{ch}.svg": glyph_svg(ch, LETTER_HEIGHT_MM) for ch in LETTERS}
+    files.update({f"{name}.svg": glyph_svg(text, LETTER_HEIGHT_MM) for name, text in JOBS.items()})
     files["airfoil.svg"] = airfoil_svg()
     return files
 

@@ -16,6 +16,7 @@ from typing import Any
 
 import pytest
 
+import precomp.job
 from precomp import _config, excite, geometry, logs
 from precomp.errors import PrecompError
 from precomp.feedforward.config import FEEDFORWARD_TOML, HYBRID_TOML, FeedforwardConfig, HybridConfig
@@ -48,6 +49,7 @@ CONFIGS: list[tuple[Path, type, Callable[[Path], Any]]] = [
     (optimize_settings.CONFIG_PATH, OptimizeFile, OptimizerSettings.load),
     (FEEDFORWARD_TOML, FeedforwardConfig, FeedforwardConfig.load),
     (HYBRID_TOML, HybridConfig, HybridConfig.load),
+    (precomp.job.CONFIG_PATH, precomp.job.JobSettings, precomp.job.JobSettings.load),
 ]
 
 

@@ -401,7 +401,8 @@ def test_make_geometries_is_deterministic_and_up_to_date(load_script) -> None:
     first, second = module.build(), module.build()
     assert first == second
     held_out = ("letter_y", "letter_n", "letter_s", "letter_z")  # issue 5's parts never shown during development
-    assert sorted(first) == sorted(f"{n}.svg" for n in (*PAPER_PARTS, *held_out))
+    jobs = ("letter_a", "word_on")  # parts of several contours (issue 17's whole jobs)
+    assert sorted(first) == sorted(f"{n}.svg" for n in (*PAPER_PARTS, *held_out, *jobs))
     for name, text in first.items():
         assert (REPO / "geometries" / name).read_text(encoding="utf-8") == text, f"{name} is out of date"
         if name != "letter_z.svg":  # the z glyph has straight edges only

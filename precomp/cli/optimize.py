@@ -11,8 +11,8 @@ from precomp.cli._common import PLOT_SUFFIXES, mm_pair, print_json, resolve_part
 from precomp.errors import PrecompError
 from precomp.geometry import load_part
 from precomp.ident.bundle import ModelBundle
-from precomp.machine import load_machine
-from precomp.optimize.pipeline import OptimizeResult, optimize_part, output_paths, write_result
+from precomp.job import ORDERS
+from precomp.workflows.job import JobResult, optimize_job, write_job
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,7 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
             "(eq. 8), stage 2 refines the 400 Hz reference through the per-axis ANNs (eq. 10), aiming within a "
             "share of the tolerance (optimize.toml [stage2] aim_band_fraction). Writes the optimized "
             "reference (never one that breaks the machine's limits) and prints the predicted L1/L2/L-inf and the "
-            "time; --run also runs it and the same-time baseline on the simulated stage."
+            "time. The contours become one program (--order), joined by jerk-limited travel moves with the tool "
+            "off; -o writes the whole program. --run runs it and the baseline job of the same contour times on the "
+            "simulated stage and reports each contour and the job."
         ),
     )
     p.add_argument("part", metavar="PART.svg", help="SVG part file, or the name of a bundled geometry (letter_r.svg)")
@@ -35,7 +37,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--tol-um", type=float, metavar="MU", help="contour tolerance μ in µm (default: optimize.toml [problem] tol_um)"
     )
     p.add_argument("--models", metavar="DIR", help="model folder (default: the shipped models/)")
-    p.add_argument("-o", "--output", metavar="OUT.csv|.npz|.mcap", help="where to write the reference (.mcap: the run)")
+    check.add_machine_option(p, "the machine the models were made for")
+    p.add_argument(
+        "-o",
+        "--output",
+        metavar="OUT.csv|.pvt.csv|.npz|.mcap",
+        help="where to write the program (t_s,x_m,y_m,tool; .pvt.csv: position-velocity-time; .mcap: the run)",
+    )
+    p.add_argument(
+        "--order",
+        choices=ORDERS,
+        default="svg",
+        help="order of the contours: the SVG's (default) or nearest neighbour from the first contour",
+    )
     p.add_argument("--run", action="store_true", help="run the result and the same-time baseline on the machine")
     p.add_argument("--seed", type=int, default=0, help="seed of the machine's runs (default 0)")
     p.add_argument("--origin", type=mm_pair, metavar="X,Y", help="centre of the part's bounding box, mm (default 0,0)")
@@ -55,15 +69,12 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     """Optimize, write, print; exit 1 when only a best-found (flagged) trajectory could be made."""
     source = resolve_part(args.part)
     _check_options(args, source)
-    machine = load_machine()
+    machine, models = ModelBundle.load_with_machine(args.models, args.machine)
+    if args.run and not machine.can_run:
+        raise PrecompError(f"--run: {machine.name} is an external machine; write -o FILE.pvt.csv and play it there")
     part = load_part(source, origin_m=args.origin, limits=machine.limits)
-    if args.output:  # one file per contour: check every name before solving
-        n = len(args.contour) if args.contour else len(part.contours)
-        for out in output_paths(args.output, n):
-            check.output_file(out, "-o", inputs=[source])
     progress = None if args.quiet else _Progress()
-    models = ModelBundle.load(args.models, machine)
-    result = optimize_part(
+    result = optimize_job(
         part,
         machine,
         a_max=args.amax,
@@ -73,16 +84,17 @@ def cmd_optimize(args: argparse.Namespace) -> int:
         run=args.run,
         seed=args.seed,
         contours=args.contour,
+        order=args.order,
         progress=progress,
         lower_bound=args.lower_bound,
     )
     if progress is not None:
         progress.close()
-    written = write_result(result, args.output, part) if args.output else []
+    written = [write_job(result, args.output, machine, part)] if args.output else []
     if args.plot:
         from precomp.plots import plot_optimization  # matplotlib: only when asked
 
-        plot_optimization(result, part, args.plot, tol_um=result.tol_m * 1e6)
+        plot_optimization(result.optimized, part, args.plot, tol_um=result.tol_m * 1e6)
     if args.json:
         print_json(result.to_json())
     else:
@@ -103,7 +115,7 @@ def _check_options(args: argparse.Namespace, source: object) -> None:
         check.at_least(k, 0, "--contour")
     if args.output and args.output.lower().endswith(".mcap") and not args.run:
         raise PrecompError(f"-o: {args.output}: an MCAP output is a run log; add --run, or write .csv or .npz")
-    check.output_file(args.output, "-o", (".csv", ".npz", ".mcap"), inputs=[source])
+    check.output_file(args.output, "-o", (".csv", ".npz", ".mcap"), inputs=[source])  # .pvt.csv ends in .csv
     check.output_file(args.plot, "--plot", PLOT_SUFFIXES, inputs=[source, args.output])
     if args.models is not None and not Path(args.models).is_dir():
         raise PrecompError(f"--models: {args.models}: no such model folder")
@@ -137,18 +149,37 @@ class _Progress:
             sys.stderr.write("\n")
 
 
-def _print_table(result: OptimizeResult, written: list) -> None:
-    """Human-readable summary per contour."""
+def _print_table(result: JobResult, written: list) -> None:
+    """Human-readable summary per contour, then the job's."""
     for c in result.contours:
         p = c.predicted.to_um_dict()
         line = f"{c.contour}: time {c.time_s:.3f} s  predicted L1 {p['l1_um']:.1f}  L2 {p['l2_um']:.1f}"
         print(line + f"  L∞ {p['linf_um']:.1f} µm" + ("  [best found]" if c.best_found else ""))
-        if c.measured is not None:
+        if c.measured is not None and c.baseline is not None:
             m, b, imp = c.measured.to_um_dict(), c.baseline.to_um_dict(), c.improvement_pct
             print(f"  measured  L1 {m['l1_um']:.1f}  L2 {m['l2_um']:.1f}  L∞ {m['linf_um']:.1f} µm")
             print(f"  baseline  L1 {b['l1_um']:.1f}  L2 {b['l2_um']:.1f}  L∞ {b['linf_um']:.1f} µm (same time)")
             print(f"  improvement  L1 {imp['l1']:.1f} %  L2 {imp['l2']:.1f} %  L∞ {imp['linf']:.1f} %")
-    solve = result.solve_s
+    _print_job(result)
+    solve = result.optimized.solve_s
     print(f"solve: stage 1 {solve['stage1']:.1f} s, stage 2 {solve['stage2']:.1f} s")
     for path in written:
         print(f"wrote {path}")
+
+
+def _print_job(result: JobResult) -> None:
+    """The job block: its time, the time between contours and the job's metrics."""
+    program = result.program
+    order = " ".join(str(k) for k in program.contours)
+    print(
+        f"job: {len(program.contours)} contour(s) in {result.order} order ({order}), time {result.time_s:.3f} s "
+        f"(moves and dwells {program.moves_s:.3f} s)"
+    )
+    rows = [("predicted", result.predicted), ("measured", result.measured), ("baseline", result.baseline)]
+    for label, m in rows:
+        if m is not None:
+            d = m.to_um_dict()
+            print(f"  {label:<9} L1 {d['l1_um']:.1f}  L2 {d['l2_um']:.1f}  L∞ {d['linf_um']:.1f} µm")
+    imp = result.improvement_pct
+    if imp is not None:
+        print(f"  improvement  L1 {imp['l1']:.1f} %  L2 {imp['l2']:.1f} %  L∞ {imp['linf']:.1f} %")

@@ -14,15 +14,12 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Any
 
-from precomp import trajectory
 from precomp.errors import PrecompError
 from precomp.geometry import Contour, Part
 from precomp.ident.bundle import ModelBundle
-from precomp.logs import write_run
 from precomp.metrics import ContourMetrics, l1_l2_linf
 from precomp.optimize.problem import ContourProblem
 from precomp.optimize.settings import OptimizerSettings, default_settings
@@ -275,35 +272,3 @@ def _run_and_measure(
     result.measured = l1_l2_linf(opt.output, contour)
     result.baseline = l1_l2_linf(base.output, contour)
     result.runs = {"optimized": opt, "baseline": base}
-
-
-# --------------------------------------------------------------------------- files
-
-
-def output_paths(path: str | Path, n_contours: int) -> list[Path]:
-    """One file per contour: ``path`` itself for one contour, else ``stem_c<k>.suffix``."""
-    p = Path(path)
-    if n_contours == 1:
-        return [p]
-    return [p.with_name(f"{p.stem}_c{k}{p.suffix}") for k in range(n_contours)]
-
-
-def write_result(result: OptimizeResult, path: str | Path, part: Part | None = None) -> list[Path]:
-    """Write each contour's reference as CSV, NPZ (with metadata incl. ``best_found``) or MCAP (a run log if run)."""
-    suffix = Path(path).suffix.lower()
-    if suffix not in (".csv", ".npz", ".mcap"):
-        raise PrecompError(f"{path}: unknown output format {suffix!r} (use .csv, .npz or .mcap)")
-    written = []
-    for contour_result, out in zip(result.contours, output_paths(path, len(result.contours)), strict=True):
-        if suffix == ".mcap":
-            run = contour_result.runs.get("optimized")
-            if run is None:
-                raise PrecompError(
-                    f"{path}: an MCAP output is a run log of a run; run it, or write .csv or .npz", option="run"
-                )
-            source = (Path(part.source).name, part.svg_bytes) if part is not None and part.svg_bytes else run.source
-            write_run(replace(run, meta={**run.meta, "optimize": contour_result.to_json()}, source=source), out)
-        else:
-            trajectory.save(contour_result.reference, out)
-        written.append(out)
-    return written

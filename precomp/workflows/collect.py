@@ -83,7 +83,7 @@ def make_plan(minutes: float, seed: int, config: ExciteSettings | None = None) -
     return plan
 
 
-def _config_hash(config: ExciteSettings) -> str:
+def recipe_hash(config: ExciteSettings) -> str:
     """The excitation recipe's hash: the settings and the reference rate (the same JSON as when excite.toml held
     ``rate_hz``, so data sets made then can still be resumed)."""
     recipe = {"rate_hz": DEFAULT_RATE_HZ, **dataclasses.asdict(config)}
@@ -97,6 +97,16 @@ def _get_machine(spec: str | Machine) -> Machine:
     if spec not in _MACHINES:
         _MACHINES[spec] = load_machine(spec)
     return _MACHINES[spec]
+
+
+def check_excitable(machine: Machine) -> None:
+    """Refuse a machine the excitation cannot move: it draws XY motions (two axes)."""
+    if len(machine.axes) != 2:
+        raise PrecompError(
+            f"{machine.name} has axes {', '.join(machine.axes)}: the identification excitation is made for two-axis "
+            "(XY) machines",
+            option="machine",
+        )
 
 
 def make_reference(entry: dict[str, Any], machine: Machine, config: ExciteSettings | None = None) -> Any:
@@ -143,6 +153,13 @@ def collect(
     cfg = config if config is not None else load_config()
     spec: str | Machine = machine if machine is not None else DEFAULT_PRESET
     m = _get_machine(spec)
+    check_excitable(m)
+    if not getattr(m, "can_run", True):
+        raise PrecompError(
+            f"{m.name} is a machine precomp cannot drive: write its experiments with `precomp excite`, play them "
+            "and bring the logs back with `precomp import LOG... --plan DIR`",
+            option="machine",
+        )
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     plan = make_plan(minutes, seed, cfg)
@@ -152,7 +169,7 @@ def collect(
         "minutes": minutes,
         "machine": m.name,
         "preset_hash": m.preset_hash,
-        "excite_config_hash": _config_hash(cfg),
+        "excite_config_hash": recipe_hash(cfg),
         "complete": False,
         "runs": plan,
     }

@@ -111,17 +111,17 @@ def test_a_folder_without_write_permission_is_refused(files, capsys):
         locked.chmod(0o700)
 
 
-def test_every_contour_file_of_optimize_is_checked_before_solving(files, capsys):
-    """Two contours write stem_c0 and stem_c1: a folder in the way of the second is found before solving."""
+def test_the_program_file_of_a_part_with_two_contours_is_checked_before_solving(files, capsys):
+    """A part of two contours is one program, one file: a folder in its way is found before solving."""
     frame = files["dir"] / "frame.svg"
     frame.write_text(
         '<svg xmlns="http://www.w3.org/2000/svg" width="60mm" height="60mm" viewBox="0 0 60 60">'
         '<path d="M 10 10 L 50 10 L 50 50 L 10 50 Z M 20 20 L 20 40 L 40 40 L 40 20 Z"/></svg>',
         encoding="utf-8",
     )
-    (files["dir"] / "out_c1.csv").mkdir()
-    argv = ["optimize", frame, "--amax", "1", "-o", files["dir"] / "out.csv"]
-    refused(capsys, argv, "-o", "out_c1.csv is a folder", limit_s=5.0)  # the part and machine are loaded first
+    (files["dir"] / "out.pvt.csv").mkdir()
+    argv = ["optimize", frame, "--amax", "1", "-o", files["dir"] / "out.pvt.csv"]
+    refused(capsys, argv, "-o", "is a folder", limit_s=5.0)  # the part and machine are loaded first
 
 
 # --------------------------------------------------------------------------- numbers

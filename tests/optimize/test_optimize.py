@@ -81,7 +81,7 @@ def test_models_for_another_machine_are_refused(models, part, tmp_path, capsys):
     code = main(["optimize", str(part), "--amax", "1", "--models", str(foreign), "--quiet"])
     err = capsys.readouterr().err
     assert code == 2
-    assert err.startswith("precomp: error:") and "preset" in err and len(err.strip().splitlines()) == 1
+    assert err.startswith("precomp: error:") and "made for machine" in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize("args", [["--amax", "0"], ["--amax", "50"], ["--amax", "1", "--tol-um", "-3"]])

@@ -41,7 +41,9 @@ class LagMachine(Machine):
 
     def __init__(self, delay_s: float = 0.0, fail_after: int | None = None) -> None:
         preset = load_preset(DEFAULT_PRESET)
-        super().__init__({"machine": {"name": "lag", "axes": ["x", "y"]}, "limits": preset["limits"]})
+        super().__init__(
+            {"machine": {"name": "lag", "kind": "simulated_stage", "axes": ["x", "y"]}, "limits": preset["limits"]}
+        )
         self.delay_s = delay_s
         self.fail_after = fail_after
         self.calls = 0
