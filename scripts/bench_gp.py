@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--repeats", type=int, default=7, help="timing repeats (median and best are reported)")
-    ap.add_argument("--machine", default="ball_screw_feed_drive", help="feed-drive machine: a bundled name or a TOML file")
+    ap.add_argument("--machine", default="ball_screw_feed_drive", help="feed-drive machine: bundled name or TOML file")
     args = ap.parse_args(argv)
     machine = FeedDrive(args.machine)
     t0 = time.perf_counter()

@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--cache", default="models/feedforward", help="directory of the cached model and designs")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--machine", default="ball_screw_feed_drive", help="feed-drive machine: a bundled name or a TOML file")
+    ap.add_argument("--machine", default="ball_screw_feed_drive", help="feed-drive machine: bundled name or TOML file")
     ap.add_argument(
         "--ideal", default="ball_screw_feed_drive_ideal", help="second drive for Table IV (preset name, or none)"
     )
