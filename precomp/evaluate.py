@@ -99,9 +99,26 @@ def load_output(path: str | Path) -> tuple[Trajectory, Trajectory | None]:
         raise PrecompError(f"{path}: no such file")
     if path.suffix.lower() == ".mcap":
         run = read_run(path)
-        return run.output, run.reference
+        return _traced(run.output, run.meta), _traced(run.reference, run.meta)
 
     return load(path), None
+
+
+def _traced(traj: Trajectory, meta: dict) -> Trajectory:
+    """The samples of a job's run log where the tool was on (its contour segments, joined in time order); a run
+    without segments (one contour) as it is. The travel moves between contours are not part of the part."""
+    segments = meta.get("segments")
+    if not isinstance(segments, list):
+        return traj
+    keep = [
+        np.arange(s["start"], s["stop"])
+        for s in segments
+        if isinstance(s, dict) and s.get("kind") == "contour" and 0 <= s.get("start", -1) < s.get("stop", -1) <= traj.n
+    ]
+    if not keep:
+        raise PrecompError("evaluate: the run log's segments name no contour samples")
+    rows = np.concatenate(keep)
+    return Trajectory(traj.r[rows], rate_hz=traj.rate_hz, t0_s=traj.t0_s, axes=traj.axes, meta=traj.meta)
 
 
 def evaluate_run(

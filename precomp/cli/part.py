@@ -50,7 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         description=(
             "Measure a run's output against a part: for every output sample the exact distance to the nearest "
             "contour (eq. 11 of the paper), then the mean (L1), RMS (L2) and maximum (L-inf), in µm, and the "
-            "trajectory time in s."
+            "trajectory time in s. A job's run log (optimize -o job.mcap --run) counts the samples where the tool "
+            "was on, not the travel moves."
         ),
     )
     e.add_argument("run", metavar="RUN", help="an MCAP run log, or a CSV t_s,x_m,y_m (or NPZ) of the output")

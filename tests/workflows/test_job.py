@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from precomp.cli import main
+from precomp.evaluate import evaluate_run
 from precomp.export import read_program
 from precomp.geometry import part_from_svg
 from precomp.job import combine_metrics
@@ -113,6 +114,10 @@ def test_every_output_format_holds_the_whole_program(fake_optimizer, ring, stage
     assert log.source == ("ring.svg", RING_SVG.encode())
     assert [s["kind"] for s in log.meta["segments"]] == ["contour", "move", "dwell", "contour"]
     assert log.meta["optimize"]["job"]["contours"] == [0, 2]
+    # `precomp evaluate` of the job's run log measures where the tool was on: the travel move is not the part
+    ev = evaluate_run(tmp_path / "job.mcap", ring)
+    assert ev.metrics.linf_m == pytest.approx(job.measured.linf_m)
+    assert ev.metrics.l2_m == pytest.approx(job.measured.l2_m)
 
 
 def test_the_cli_writes_one_program_and_reports_the_job(fake_optimizer, tmp_path, capsys):
