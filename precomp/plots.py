@@ -169,3 +169,32 @@ def plot_optimization(result: Any, part: Any, path: str | Path, tol_um: float | 
     fig.tight_layout()
     save_figure(fig, path)
     plt.close(fig)
+
+
+def plot_refinement(report: dict[str, Any], path: str | Path, title: str = "") -> None:
+    """Contour error against trial for a refinement (``RefineResult.to_json()``'s shape, µm): L1, L2 and L∞ of
+    each trial and of the final run (plotted at trial K + 1), the same-time baseline's and the floor's as lines.
+    ``report`` may hold several methods as ``{"ann": {...}, "lti": {...}}``; each is drawn in its own colour."""
+    plt = _pyplot()
+    reports = report if "trials" not in report else {"": report}
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4), sharex=True)
+    for (name, rep), colour in zip(reports.items(), ("C0", "C1", "C2", "C3"), strict=False):
+        k = [t["trial"] for t in rep["trials"]] + [len(rep["trials"]) + 1]
+        for ax, key in zip(axes, ("l1_um", "l2_um", "linf_um"), strict=True):
+            vals = [t["measured"][key] for t in rep["trials"]] + [rep["final"]["measured"][key]]
+            ax.plot(k, vals, "o-", color=colour, label=f"{name} trials" if name else "trials")
+            if "floor" in rep:
+                ax.axhline(rep["floor"][key], color=colour, ls=":", lw=1.0, label=f"{name} floor".strip())
+    first = next(iter(reports.values()))
+    for ax, key, label in zip(axes, ("l1_um", "l2_um", "linf_um"), ("L1", "L2", "L∞"), strict=True):
+        if "baseline" in first:
+            ax.axhline(first["baseline"][key], color="C3", ls="--", lw=1.0, label="same-time baseline")
+        ax.set_yscale("log")
+        ax.set_xlabel(f"trial ({len(first['trials']) + 1}: the final reference on a fresh seed)")
+        ax.set_ylabel(f"{label} (µm)")
+        ax.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)

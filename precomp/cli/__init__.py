@@ -19,6 +19,7 @@ from precomp.cli import ident as cli_ident
 from precomp.cli import machine as cli_machine
 from precomp.cli import optimize as cli_optimize
 from precomp.cli import part as cli_part
+from precomp.cli import refine as cli_refine
 from precomp.cli import sweep as cli_sweep
 from precomp.errors import PrecompError
 
@@ -29,6 +30,7 @@ GROUPS = (
     cli_data,  # import, collect
     cli_ident,  # identify, train, validate-models
     cli_optimize,  # optimize
+    cli_refine,  # refine
     cli_sweep,  # sweep
     cli_feedforward,  # feedforward ...
 )

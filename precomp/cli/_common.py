@@ -223,3 +223,15 @@ def parsed(flag: str, parse: Any, *values: Any) -> Any:
         return parse(*values)
     except PrecompError as exc:
         raise PrecompError(f"{flag}: {exc}") from None
+
+
+def refine_state(state: str | os.PathLike, trial_log: str | os.PathLike | None, others: Sequence[Any]) -> None:
+    """``refine --state DIR [--trial-log LOG.mcap]``: a folder that can be written, an MCAP log that exists, and
+    none of the simulated loop's options (``--trials``, ``-o``, ``--plot``: ``others``, None when not given)."""
+    if any(o is not None for o in others):
+        raise PrecompError("--state: the external loop takes no --trials, -o or --plot (DIR/next.csv is its output)")
+    output_dir(state, "--state", inputs=[trial_log])
+    if trial_log is not None:
+        input_files([trial_log], "--trial-log")
+        if Path(trial_log).suffix.lower() != ".mcap":
+            raise PrecompError(f"--trial-log: {trial_log}: expected a run log (.mcap, from precomp import or run)")

@@ -14,6 +14,7 @@ from precomp._files import atomic_write
 from precomp.cli import _common as check
 from precomp.cli._common import print_json
 from precomp.errors import PrecompError
+from precomp.export import read_program
 from precomp.logs import write_run
 from precomp.machine import DEFAULT_PRESET, load_machine
 from precomp.machine.presets import (
@@ -66,6 +67,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"precomp: warning: {v.describe()}; the machine's setpoint limiter will act", file=sys.stderr)
     run = machine.run(reference, args.seed)
     run.source = (Path(args.reference).name, Path(args.reference).read_bytes())  # provenance: the reference file
+    segments = program_segments(args.reference)
+    if segments is not None:  # a job's program: `evaluate` then measures where the tool was on
+        run.meta = {**run.meta, "segments": segments}
     write_run(run, args.output)
     active = int(run.limiter.sum())
     print(
@@ -73,6 +77,23 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"machine {machine.name}, seed {args.seed}, limiter active at {active} sample(s)"
     )
     return 0
+
+
+def program_segments(path: str) -> list[dict] | None:
+    """The segments of a program file (a CSV with a ``tool`` column, or an NPZ with ``tool``), else None."""
+    p = Path(path)
+    if p.suffix.lower() == ".csv":
+        with open(p, encoding="utf-8", errors="replace") as fh:
+            header = fh.readline().strip().split(",")
+        if "tool" not in header:
+            return None
+    elif p.suffix.lower() == ".npz":
+        with np.load(p, allow_pickle=False) as data:
+            if "tool" not in data.files:
+                return None
+    else:
+        return None
+    return [s.to_json() for s in read_program(p).segments]
 
 
 # --------------------------------------------------------------------------- precomp machine new | show

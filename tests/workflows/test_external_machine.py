@@ -100,8 +100,9 @@ def test_the_exported_job_is_one_limit_checked_program_with_a_travel_move(extern
     assert machine.check(program.trajectory) == []
 
 
-def test_the_played_job_traces_both_contours(external: dict) -> None:
+def test_the_played_job_traces_both_contours(external: dict, capsys) -> None:
     program = read_program(external["job"])
+    worst = 0.0
     part = load_part(external["part"], limits=load_machine(external["machine_file"]).limits)
     run = external["simulator"].run(program.trajectory, seed=7)
     for seg in program.contour_segments:
@@ -110,6 +111,13 @@ def test_the_played_job_traces_both_contours(external: dict) -> None:
         # One epoch on 36 s of data makes no good model (quality is measured by the scripts, on real data sets):
         # this checks the program's placement and order: another contour, or a shifted program, is 30 mm off.
         assert metrics.linf_m < 0.5e-3, (seg, metrics)
+        worst = max(worst, metrics.linf_m)
+    # the same through the commands: `run` plays the PVT table, `evaluate` measures where its tool was on
+    log = external["root"] / "played.mcap"
+    ok(["run", external["job"], "-o", log, "--seed", "7"])
+    capsys.readouterr()
+    ok(["evaluate", log, "--geometry", external["part"], "--json"])
+    assert json.loads(capsys.readouterr().out)["linf_um"] == pytest.approx(worst * 1e6, abs=1e-6)
 
 
 def test_another_machines_models_are_refused_for_the_lab_machine(external: dict, capsys) -> None:

@@ -1,0 +1,405 @@
+"""Iterative learning control from trial runs of one contour: the model-based update and the lifted LTI comparison.
+
+After a trial (the reference r_k played on the machine, the output y_k measured) the reference is updated so that
+the next trial tracks better. Both updates keep stage 2's fixed time grid: r and y are N samples at the models'
+rate, and sample i of every trial is the same instant of the same time law, so a residual measured on one
+reference is "shifted to the current reference" by taking the same sample index.
+
+- **Model-based ILC** (:class:`AnnILC`, ``precomp refine --method ann``): stage 2 is solved again, warm-started at
+  the current reference, with each axis's model replaced by :class:`CorrectedModel`, γ(r) + b, where the bias
+  b = step · lowpass(ē) and ē is the mean of y_j − γ(r_j) over the trials so far (per axis, m). The correction is
+  constant in r, so the Jacobian stage 2 linearises with is the ANN's own: the network is the learning filter, and
+  stage 2's tolerance, bounds and smoothness penalty shape every update as they shaped the first try.
+- **Lifted norm-optimal ILC** (:class:`LiftedILC`, ``--method lti``): r_{k+1} = r_k + step · (GᵀG + w I)⁻¹ Gᵀ e_k,
+  G the lifted impulse response (2N × 2N, both axes coupled) of the LTI model and e_k trial k's measured contour
+  error (each sample's nearest contour point minus the sample), low-passed.
+
+Every update is held to the machine's limits and to the tolerance (:func:`backtrack`): a step that breaks either
+is halved until it does not (at most ``[trials] max_backtracks`` times), else the previous reference is kept.
+Settings: ``refine.toml`` (:class:`RefineSettings`). All values SI.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from precomp import _config
+from precomp.errors import PrecompError
+from precomp.geometry import Contour
+from precomp.metrics import closest, deviation
+from precomp.optimize.problem import ContourProblem
+from precomp.optimize.settings import OptimizerSettings, default_settings
+from precomp.optimize.stage2 import Stage2Start, predict, solve_stage2
+from precomp.trajectory import Trajectory, check_limits
+
+CONFIG_PATH = Path(__file__).with_name("refine.toml")
+METHODS = ("ann", "lti")
+
+
+# --------------------------------------------------------------------------- settings
+
+
+@dataclass(frozen=True)
+class AnnILCSettings:
+    """``[ilc]``: the model-based update's step (1: the whole mean residual) and its zero-phase low-pass (Hz)."""
+
+    step: float
+    lowpass_hz: float
+    lowpass_order: int
+
+
+@dataclass(frozen=True)
+class LiftedILCSettings:
+    """``[lti]``: the lifted ILC's input weight (relative to the largest eigenvalue of GᵀG), step and low-pass."""
+
+    weight_input: float
+    step: float
+    lowpass_hz: float
+    lowpass_order: int
+
+
+@dataclass(frozen=True)
+class TrialSettings:
+    """``[trials]``: how many times a step that breaks the limits or the tolerance is halved."""
+
+    max_backtracks: int
+
+
+@dataclass(frozen=True)
+class FloorSettings:
+    """``[floor]``: the seeds of the floor's runs (``seeds`` of them from ``first_seed``)."""
+
+    seeds: int
+    first_seed: int
+
+
+@dataclass(frozen=True)
+class RefineSettings:
+    """All of ``refine.toml`` (keys documented there)."""
+
+    ilc: AnnILCSettings
+    lti: LiftedILCSettings
+    trials: TrialSettings
+    floor: FloorSettings
+
+    @classmethod
+    def load(cls, path: str | Path = CONFIG_PATH) -> RefineSettings:
+        """The settings of ``path`` (default: the package's ``refine.toml``), validated."""
+        return _config.load(cls, path)
+
+    def validate(self) -> None:
+        """Refuse values that cannot work, in one line."""
+        for name, t in (("ilc", self.ilc), ("lti", self.lti)):
+            if not t.step > 0 or not t.lowpass_hz >= 0 or t.lowpass_order < 1:
+                raise PrecompError(f"refine.toml [{name}]: need step > 0, lowpass_hz >= 0 and lowpass_order >= 1")
+        if not self.lti.weight_input >= 0:
+            raise PrecompError(f"refine.toml [lti]: weight_input must be >= 0, got {self.lti.weight_input}")
+        if self.trials.max_backtracks < 0 or self.floor.seeds < 2 or self.floor.first_seed < 0:
+            raise PrecompError("refine.toml: need [trials] max_backtracks >= 0, [floor] seeds >= 2, first_seed >= 0")
+
+    def with_ilc(self, **changes: Any) -> RefineSettings:
+        """A validated copy with ``[ilc]`` keys changed."""
+        out = _config.replace(self, "refine", ilc=_config.replace(self.ilc, "refine [ilc]", **changes))
+        out.validate()
+        return out
+
+    def with_lti(self, **changes: Any) -> RefineSettings:
+        """A validated copy with ``[lti]`` keys changed."""
+        out = _config.replace(self, "refine", lti=_config.replace(self.lti, "refine [lti]", **changes))
+        out.validate()
+        return out
+
+
+@functools.cache
+def refine_settings() -> RefineSettings:
+    """The package's ``refine.toml`` (read once)."""
+    return RefineSettings.load()
+
+
+# --------------------------------------------------------------------------- the corrected model
+
+
+class CorrectedModel:
+    """A stage-2 sequence model plus a fixed bias: ``predict(r) = model.predict(r) + bias_m`` (m).
+
+    ``bias_m`` (N,) is on the reference's grid: it applies to references of exactly N samples, sample by sample
+    (stage 2 keeps the time grid, so sample i is the same instant on every trial). The Jacobian is the model's
+    own. Stage 2's fast paths see what the model has: ``lag``, ``jacobian(r, dense=False)`` (the band),
+    ``windows`` / ``jacobian_windows`` (outputs and band in one pass) exist here exactly when they exist on the
+    model; every other attribute is the model's. Stage 2 must evaluate the whole horizon in one piece
+    (:func:`full_horizon`): a window's sequence does not start at sample 0.
+    """
+
+    def __init__(self, model: Any, bias_m: np.ndarray) -> None:
+        self.model = model
+        self.bias_m = np.asarray(bias_m, dtype=float).reshape(-1)
+        if not np.all(np.isfinite(self.bias_m)):
+            raise PrecompError("ILC: the model correction has NaN or infinite values")
+        band = "dense" in _parameters(model.jacobian)
+        self.jacobian: Callable[..., np.ndarray] = self._band_jacobian if band else self._dense_jacobian
+        if hasattr(model, "jacobian_windows") and hasattr(model, "windows"):
+            self.windows = model.windows
+            self.jacobian_windows = self._jacobian_windows
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "model":  # not set yet (unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.model, name)
+
+    def _bias(self, n: int) -> np.ndarray:
+        if n != self.bias_m.size:
+            raise PrecompError(
+                f"ILC: a corrected model predicts references of {self.bias_m.size} samples, got {n} "
+                "(stage 2 must solve the whole horizon in one window)"
+            )
+        return self.bias_m
+
+    def predict(self, r: np.ndarray) -> np.ndarray:
+        """γ(r) + bias (N,), m."""
+        out = np.asarray(self.model.predict(r), dtype=float)
+        return out + self._bias(out.size)
+
+    def _band_jacobian(self, r: np.ndarray, dense: bool = True) -> np.ndarray:
+        return self.model.jacobian(r, dense=dense)
+
+    def _dense_jacobian(self, r: np.ndarray) -> np.ndarray:
+        return self.model.jacobian(r)
+
+    def _jacobian_windows(self, windows_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        y, band = self.model.jacobian_windows(windows_m)
+        y = np.asarray(y, dtype=float)
+        return y + self._bias(y.size), band
+
+
+def _parameters(fn: Any) -> Sequence[str]:
+    import inspect
+
+    try:
+        return list(inspect.signature(fn).parameters)
+    except (TypeError, ValueError):
+        return []
+
+
+def full_horizon(settings: OptimizerSettings, n: int) -> OptimizerSettings:
+    """``settings`` with stage 2 solving ``n`` samples in one window (what a :class:`CorrectedModel` needs)."""
+    if n <= settings.stage2.full_horizon_max_samples:
+        return settings
+    return settings.with_stage2(full_horizon_max_samples=n)
+
+
+# --------------------------------------------------------------------------- filters and errors
+
+
+def lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float, order: int) -> np.ndarray:
+    """Zero-phase Butterworth low-pass of ``x`` (N,) or (N, axes) along time (forward-backward, scipy's
+    ``sosfiltfilt``, odd extension at the ends); ``cutoff_hz`` 0 or at/above Nyquist returns ``x`` unchanged."""
+    from scipy.signal import butter, sosfiltfilt
+
+    x = np.asarray(x, dtype=float)
+    if cutoff_hz <= 0 or cutoff_hz >= 0.5 * rate_hz:
+        return x.copy()
+    sos = butter(order, cutoff_hz, fs=rate_hz, output="sos")
+    pad = min(3 * (2 * len(sos) + 1), x.shape[0] - 1)
+    return np.asarray(sosfiltfilt(sos, x, axis=0, padlen=max(pad, 0)))
+
+
+def contour_error(output_m: np.ndarray, contour: Contour) -> np.ndarray:
+    """Each output sample's nearest contour point minus the sample (N, 2), m: the contour error as a vector."""
+    c = closest(output_m, contour)
+    return contour.at(c.progress_m) - np.asarray(output_m, dtype=float)
+
+
+def mean_residual(references: Sequence[np.ndarray], measured: Sequence[np.ndarray], models: Sequence[Any]) -> np.ndarray:
+    """ē (N, 2) m: the mean over trials of y_j − γ(r_j), γ the (uncorrected) models' prediction."""
+    if not references or len(references) != len(measured):
+        raise PrecompError(f"ILC: need one measured output per reference, got {len(references)} and {len(measured)}")
+    res = [np.asarray(y, dtype=float) - predict(models, np.asarray(r, dtype=float)) for r, y in zip(references, measured, strict=True)]
+    return np.mean(res, axis=0)
+
+
+# --------------------------------------------------------------------------- the step's safeguard
+
+
+@dataclass(frozen=True)
+class Update:
+    """One ILC update: the next reference r (N, 2) m, the share α of the proposed step that was kept (0: the
+    previous reference again), its predicted output (N, 2) m (the corrected model's or the LTI's) and a note."""
+
+    r: np.ndarray
+    alpha: float
+    predicted: np.ndarray
+    note: str = ""
+
+
+def backtrack(
+    r_old: np.ndarray,
+    r_new: np.ndarray,
+    rejects: Callable[[np.ndarray], str],
+    max_halvings: int,
+) -> tuple[np.ndarray, float, str]:
+    """r_old + α (r_new − r_old) for the largest α in 1, 1/2, ... (``max_halvings`` halvings) that ``rejects``
+    passes (returns "" for an acceptable reference, else why not); α = 0 (r_old) when none does.
+    Returns (r, α, note): the note names the first rejection when α < 1."""
+    first = ""
+    alpha = 1.0
+    for _ in range(max_halvings + 1):
+        r = r_old + alpha * (r_new - r_old)
+        why = rejects(r)
+        if not why:
+            note = "" if alpha == 1.0 else f"step halved to {alpha:g} ({first})"
+            return r, alpha, note
+        first = first or why
+        alpha *= 0.5
+    return r_old.copy(), 0.0, f"no step kept, the previous reference is played again ({first})"
+
+
+def _limits_and_tolerance(
+    problem: ContourProblem, output_of: Callable[[np.ndarray], np.ndarray], current: np.ndarray
+) -> Callable[[np.ndarray], str]:
+    """A ``rejects`` for :func:`backtrack`: the machine's limits on r, then the predicted output within μ, or,
+    where the current reference's output (``current``, N × 2 m) is already outside μ, not further out than it."""
+    allowed = max(problem.tol_m, float(np.max(deviation(current, problem.contour)))) * 1.001
+
+    def rejects(r: np.ndarray) -> str:
+        viol = check_limits(Trajectory(r, rate_hz=problem.rate_hz), problem.limits)
+        if viol:
+            return viol[0].describe()
+        worst = float(np.max(deviation(output_of(r), problem.contour)))
+        if worst > allowed:
+            return f"predicted L∞ {worst * 1e6:.1f} µm above the tolerance {allowed * 1e6:.1f} µm"
+        return ""
+
+    return rejects
+
+
+# --------------------------------------------------------------------------- model-based ILC
+
+
+class AnnILC:
+    """The model-based update: stage 2 again, through the ANNs corrected by the trials' mean residual.
+
+    ``start`` gives stage 2's target Ξ̄ and tangent angles (stage 1's time law resampled, as for the first try);
+    the reference is warm-started at the latest one. ``settings`` is ``refine.toml``, ``optimizer`` the
+    optimizer's settings (stage 2's, made to solve the whole horizon in one window).
+    """
+
+    def __init__(
+        self,
+        problem: ContourProblem,
+        models: Sequence[Any],
+        start: Stage2Start,
+        settings: RefineSettings | None = None,
+        optimizer: OptimizerSettings | None = None,
+    ) -> None:
+        self.problem, self.models, self.start = problem, tuple(models), start
+        self.settings = settings if settings is not None else refine_settings()
+        base = optimizer if optimizer is not None else default_settings()
+        self.optimizer = full_horizon(base, start.target.shape[0])
+
+    def bias(self, references: Sequence[np.ndarray], measured: Sequence[np.ndarray]) -> np.ndarray:
+        """b = step · lowpass(ē) (N, 2), m."""
+        cfg = self.settings.ilc
+        e = mean_residual(references, measured, self.models)
+        return cfg.step * lowpass(e, self.problem.rate_hz, cfg.lowpass_hz, cfg.lowpass_order)
+
+    def update(
+        self, references: Sequence[np.ndarray], measured: Sequence[np.ndarray], progress: Callable[[str], None] | None = None
+    ) -> Update:
+        """The next reference after the trials so far (``references[j]`` played, ``measured[j]`` its output)."""
+        b = self.bias(references, measured)
+        corrected = tuple(CorrectedModel(m, b[:, a]) for a, m in enumerate(self.models))
+        r_k = np.asarray(references[-1], dtype=float)
+        start = Stage2Start(self.start.target, r_k, self.start.alpha)
+
+        def on_iter(iterations: int, done: int, total: int) -> None:
+            if progress is not None:
+                progress(f"ILC stage 2: iteration {iterations}")
+
+        s2 = solve_stage2(self.problem, corrected, start, self.optimizer, progress=on_iter)
+        note = "" if s2.improved else f"stage 2: {s2.message}"
+        rejects = _limits_and_tolerance(self.problem, lambda r: predict(corrected, r), predict(corrected, r_k))
+        r, alpha, why = backtrack(r_k, s2.r, rejects, self.settings.trials.max_backtracks)
+        if not s2.improved:
+            alpha = 0.0
+        return Update(r, alpha, predict(corrected, r), "; ".join(n for n in (note, why) if n))
+
+
+# --------------------------------------------------------------------------- lifted LTI ILC
+
+
+def lifted_response(lti: Any, n: int, rate_hz: float) -> np.ndarray:
+    """The LTI model's lifted map from the reference to the output over ``n`` samples, (n·ny × n·nu), blocks
+    ordered axis by axis (x samples, then y samples), m/m.
+
+    Zero-order hold at ``rate_hz``, from rest at r_0 (as :meth:`LTIModel.simulate`): y_i = D r_i +
+    Σ_{j<i} C A^{i-1-j} B r_j + C A^i x_ss(r_0), x_ss = (I − A)⁻¹ B r_0, so column 0 also collects the initial
+    state's response.
+    """
+    Ad, Bd, C, D = lti.discretize(rate_hz)
+    nx, nu, ny = Ad.shape[0], Bd.shape[1], C.shape[0]
+    markov = np.empty((n, ny, nu))  # h_0 = D, h_k = C A^{k-1} B
+    free = np.empty((n, ny, nu))  # C A^i (I - A)^-1 B: the initial state's response to r_0
+    markov[0] = D
+    x_ss = np.linalg.solve(np.eye(nx) - Ad, Bd)
+    AkB, Akx = Bd.copy(), x_ss.copy()
+    for k in range(n):
+        free[k] = C @ Akx
+        Akx = Ad @ Akx
+        if k + 1 < n:
+            markov[k + 1] = C @ AkB
+            AkB = Ad @ AkB
+    i = np.arange(n)[:, None] - np.arange(n)[None, :]
+    G = np.where((i >= 0)[:, :, None, None], markov[np.clip(i, 0, None)], 0.0)  # (n, n, ny, nu)
+    G[:, 0] += free
+    return G.transpose(2, 0, 3, 1).reshape(ny * n, nu * n)
+
+
+def lifted_ilc_update(G: np.ndarray, e: np.ndarray, weight: float, step: float = 1.0) -> np.ndarray:
+    """The norm-optimal step Δr = step · (GᵀG + w λ_max I)⁻¹ Gᵀ e (N, 2), m, for the error e (N, 2), m (both
+    axes stacked as ``G``'s blocks); ``weight`` w is relative to λ_max, the largest eigenvalue of GᵀG."""
+    import scipy.linalg
+
+    n = e.shape[0]
+    GtG = G.T @ G
+    lam = float(np.linalg.norm(G, 2)) ** 2
+    rhs = G.T @ e.T.reshape(-1)
+    dr = scipy.linalg.solve(GtG + weight * lam * np.eye(GtG.shape[0]), rhs, assume_a="pos")
+    return step * dr.reshape(-1, n).T
+
+
+class LiftedILC:
+    """The classic comparison: lifted norm-optimal ILC on the LTI model, from each trial's measured contour error.
+
+    Only the latest trial enters an update (the textbook law); its error is low-passed first. The predicted output
+    of a step is y_k + G Δr (the measured output moved by the model's response), checked against the tolerance.
+    """
+
+    def __init__(self, problem: ContourProblem, lti: Any, n: int, settings: RefineSettings | None = None) -> None:
+        if lti is None:
+            raise PrecompError("ILC --method lti: the models have no LTI model (lti.json)")
+        self.problem = problem
+        self.settings = settings if settings is not None else refine_settings()
+        self.G = lifted_response(lti, n, problem.rate_hz)
+
+    def update(
+        self, references: Sequence[np.ndarray], measured: Sequence[np.ndarray], progress: Callable[[str], None] | None = None
+    ) -> Update:
+        """The next reference after the latest trial (``references[-1]`` played, ``measured[-1]`` its output)."""
+        cfg = self.settings.lti
+        r_k, y_k = np.asarray(references[-1], dtype=float), np.asarray(measured[-1], dtype=float)
+        e = lowpass(contour_error(y_k, self.problem.contour), self.problem.rate_hz, cfg.lowpass_hz, cfg.lowpass_order)
+        dr = lifted_ilc_update(self.G, e, cfg.weight_input, cfg.step)
+        n = r_k.shape[0]
+
+        def output_of(r: np.ndarray) -> np.ndarray:
+            return y_k + (self.G @ (r - r_k).T.reshape(-1)).reshape(-1, n).T
+
+        rejects = _limits_and_tolerance(self.problem, output_of, y_k)
+        r, alpha, note = backtrack(r_k, r_k + dr, rejects, self.settings.trials.max_backtracks)
+        return Update(r, alpha, output_of(r), note)

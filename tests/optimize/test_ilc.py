@@ -1,0 +1,168 @@
+"""Iterative learning control (precomp.optimize.ilc): on a known linear plant with additive noise both updates reach
+the noise floor within a few trials, every reference stays within the limits, and the corrected model keeps
+stage 2's fast paths."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from precomp.errors import PrecompError
+from precomp.ident.lti import LTIModel
+from precomp.metrics import l1_l2_linf
+from precomp.optimize.ilc import (
+    AnnILC,
+    CorrectedModel,
+    LiftedILC,
+    RefineSettings,
+    backtrack,
+    lifted_response,
+    lowpass,
+    refine_settings,
+)
+from precomp.optimize.settings import default_settings
+from precomp.optimize.stage2 import Stage2Start, _has_band_jacobian, predict, solve_stage2
+from precomp.trajectory import Limits, Trajectory, check_limits
+from precomp.workflows.refine import floor
+
+from . import toy
+
+TOL = 20e-6
+LIMITS = Limits.from_values([-0.19, 0.19], 1.5, 40.0)
+RATE = 400.0
+MODEL_HZ, PLANT_HZ, ZETA = 10.0, 9.0, 0.6  # the models' bandwidth; the plant's, 10 % slower: what ILC must learn
+NOISE_M = 0.4e-6  # RMS of the plant's additive run-to-run noise per axis
+
+
+def second_order(freq_hz: float, zeta: float) -> LTIModel:
+    """Both axes as y'' = ω²(r − y) − 2ζω y' (the toy axis without friction), uncoupled."""
+    w = 2 * math.pi * freq_hz
+    a = np.array([[0.0, 1.0], [-w * w, -2 * zeta * w]])
+    A = np.kron(np.eye(2), a)
+    B = np.kron(np.eye(2), np.array([[0.0], [w * w]]))
+    C = np.kron(np.eye(2), np.array([[1.0, 0.0]]))
+    return LTIModel(A, B, C, np.zeros((2, 2)), 1.0 / RATE, axes=("x", "y"))
+
+
+class Plant:
+    """A known linear plant (the toy axis's linear part at PLANT_HZ) with smooth additive noise: a machine."""
+
+    limits = LIMITS
+
+    def __init__(self) -> None:
+        self.fir = toy.FIRModel.of_toy_axis(history=60, rate_hz=RATE, freq_hz=PLANT_HZ, damping=ZETA)
+
+    def run(self, reference: Trajectory, seed: int = 0) -> SimpleNamespace:
+        rng = np.random.default_rng(seed)
+        n = lowpass(rng.standard_normal(reference.r.shape), RATE, 15.0, 2)
+        noise = n / np.sqrt(np.mean(n * n)) * NOISE_M
+        return SimpleNamespace(measured=predict([self.fir, self.fir], reference.r) + noise)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    """The corner problem, the model, the plant and the first try (stage 2 through the model)."""
+    target, alpha = toy.corner_target(side_m=0.004, speed_m_s=0.02, radius_m=3e-4, dwell_s=0.1)
+    problem = toy.target_problem(target, LIMITS, 2.0, 0.5, TOL)
+    model = toy.FIRModel.of_toy_axis(history=60, rate_hz=RATE, freq_hz=MODEL_HZ, damping=ZETA)
+    start = Stage2Start(target, target, alpha)
+    first = solve_stage2(problem, (model, model), start, default_settings())
+    assert first.success
+    return SimpleNamespace(problem=problem, model=model, start=start, r0=first.r, plant=Plant())
+
+
+def trials(setup, ilc, k: int = 3) -> tuple[list[np.ndarray], list[float]]:
+    """k trials (seed j for trial j) and the final run (seed 100): the references and the measured L2s (m)."""
+    refs, outs, l2 = [setup.r0.copy()], [], []
+    for j in range(1, k + 1):
+        y = setup.plant.run(Trajectory(refs[-1], rate_hz=RATE), seed=j).measured
+        outs.append(y)
+        l2.append(l1_l2_linf(y, setup.problem.contour).l2_m)
+        refs.append(ilc.update(refs, outs).r)
+    y = setup.plant.run(Trajectory(refs[-1], rate_hz=RATE), seed=100).measured
+    l2.append(l1_l2_linf(y, setup.problem.contour).l2_m)
+    return refs, l2
+
+
+def noise_floor(setup, r: np.ndarray) -> float:
+    return floor(setup.plant, Trajectory(r, rate_hz=RATE), setup.problem.contour, list(range(200, 210))).l2_m
+
+
+def test_model_based_ilc_reaches_the_noise_floor_within_the_limits(setup) -> None:
+    ilc = AnnILC(setup.problem, (setup.model, setup.model), setup.start)
+    refs, l2 = trials(setup, ilc)
+    fl = noise_floor(setup, refs[-1])
+    assert l2[0] > 4 * fl  # the model's error is well above the floor on the first try
+    assert l2[-1] <= 1.3 * fl, (l2, fl)
+    for r in refs:
+        assert check_limits(Trajectory(r, rate_hz=RATE), LIMITS) == []
+
+
+def test_lifted_lti_ilc_reaches_the_noise_floor_within_the_limits(setup) -> None:
+    ilc = LiftedILC(setup.problem, second_order(MODEL_HZ, ZETA), setup.r0.shape[0])
+    refs, l2 = trials(setup, ilc)
+    fl = noise_floor(setup, refs[-1])
+    assert l2[0] > 4 * fl
+    assert l2[-1] <= 1.3 * fl, (l2, fl)
+    for r in refs:
+        assert check_limits(Trajectory(r, rate_hz=RATE), LIMITS) == []
+
+
+def test_a_step_that_breaks_the_limits_is_halved_or_dropped() -> None:
+    r_old, r_new = np.zeros((5, 2)), np.ones((5, 2))
+    r, alpha, note = backtrack(r_old, r_new, lambda r: "too far" if r.max() > 0.3 else "", 4)
+    assert alpha == 0.25 and np.allclose(r, 0.25) and "too far" in note
+    r, alpha, note = backtrack(r_old, r_new, lambda r: "never", 2)
+    assert alpha == 0.0 and np.all(r == 0) and "previous reference" in note
+
+
+def test_the_corrected_model_adds_its_bias_and_keeps_the_models_jacobian(setup) -> None:
+    n = setup.r0.shape[0]
+    bias = np.linspace(0, 1e-6, n)
+    cm = CorrectedModel(setup.model, bias)
+    r = setup.r0[:, 0]
+    assert np.allclose(cm.predict(r), setup.model.predict(r) + bias)
+    assert np.array_equal(cm.jacobian(r), setup.model.jacobian(r))
+    assert cm.history == setup.model.history and not _has_band_jacobian(cm)  # the FIR model has no band form
+    with pytest.raises(PrecompError, match="samples"):
+        cm.predict(r[:-1])
+
+
+def test_the_corrected_model_keeps_the_band_fast_path() -> None:
+    class Band:
+        history, lag = 3, 1
+
+        def predict(self, r):
+            return 2 * r
+
+        def jacobian(self, r, dense=True):
+            return "band" if not dense else "dense"
+
+        def windows(self, r):
+            return np.zeros((len(r), 3))
+
+        def jacobian_windows(self, w):
+            return np.ones(len(w)), np.zeros((len(w), 3))
+
+    cm = CorrectedModel(Band(), np.full(4, 0.5))
+    assert _has_band_jacobian(cm) and cm.jacobian(np.zeros(4), dense=False) == "band"
+    y, _ = cm.jacobian_windows(cm.windows(np.zeros(4)))
+    assert np.allclose(y, 1.5)
+
+
+def test_the_lifted_response_is_the_models_simulation() -> None:
+    lti = second_order(MODEL_HZ, ZETA)
+    r = np.cumsum(np.random.default_rng(0).standard_normal((120, 2)) * 1e-4, axis=0) + 0.01
+    G = lifted_response(lti, 120, RATE)
+    assert np.allclose((G @ r.T.reshape(-1)).reshape(2, -1).T, lti.simulate(r, RATE), atol=1e-12)
+
+
+def test_the_settings_are_checked() -> None:
+    assert isinstance(refine_settings(), RefineSettings)
+    with pytest.raises(PrecompError, match="step"):
+        refine_settings().with_ilc(step=0.0)
+    with pytest.raises(PrecompError, match="no_such_key"):
+        refine_settings().with_lti(no_such_key=1.0)
