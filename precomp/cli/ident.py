@@ -15,13 +15,16 @@ from precomp.ident.io import default_models_dir, expand_data_paths, machine_info
 from precomp.ident.lti import SubspaceIdentifier
 from precomp.ident.validate import validate_models
 from precomp.logs import read_run
+from precomp.machine import load_machine
 from precomp.workflows.generations import train
+from precomp.workflows.learn import learn
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this group's commands to the ``precomp`` parser."""
     _register_identify(sub)
     _register_train(sub)
+    _register_learn(sub)
 
 
 # --------------------------------------------------------------------------- identify
@@ -247,8 +250,14 @@ def cmd_validate_models(args: argparse.Namespace) -> int:
         print_json(report)
         return 0
     print(f"models: {folder}  machine {report['machine']['machine']}")
+    print_error_tables(report)
+    return 0
+
+
+def print_error_tables(report: dict[str, Any]) -> None:
+    """The prediction-error tables of a ``validate-models`` report (validation split, part baselines per a_max)."""
     sections = [("validation split", report["validation"])]
-    sections += [(f"geometry baselines, a_max {k}", t) for k, t in report["geometries_by_amax"].items()]
+    sections += [(f"geometry baselines, a_max {k}", t) for k, t in report.get("geometries_by_amax", {}).items()]
     for title, table in sections:
         print(f"{title}:")
         for model in ("lti", "ann"):
@@ -259,4 +268,68 @@ def cmd_validate_models(args: argparse.Namespace) -> int:
                 f"{a}: mean {s['mean_um']:+8.2f} std {s['std_um']:8.2f} um" for a, s in table[model].items()
             )
             print(f"  {model}: {cells}")
+
+
+# --------------------------------------------------------------------------- learn (all of the above at once)
+
+
+def _register_learn(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "learn",
+        help="a machine's models in one command: data, LTI model, both ANNs within a budget, the error report",
+        description=(
+            "Collect the identification data on a simulated machine (or use the data set in --data, e.g. imported "
+            "from an external machine's logs with `precomp import --plan`), identify the LTI model, train one ANN "
+            "per axis within --budget-min minutes of wall-clock time, and print the models' prediction errors on "
+            "the validation split and on the test parts' baselines (as validate-models). Writes lti.json, "
+            "ann_<axis>.pt and metadata.json into -o."
+        ),
+    )
+    p.add_argument("-o", "--output", type=Path, required=True, metavar="DIR", help="model folder to write")
+    check.add_machine_option(p, "xy_linear_motor")
+    p.add_argument("--minutes", type=float, default=60.0, help="minutes of motion to collect (default 60)")
+    p.add_argument("--budget-min", type=float, default=20.0, help="wall-clock minutes for training (default 20)")
+    p.add_argument(
+        "--data", type=Path, default=None, metavar="DIR", help="data set to use or collect (default OUT/data)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the data set and the training (default 0)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes for collecting and training (default 1)")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    p.add_argument("--no-progress", action="store_true", help="no progress lines or bars")
+    p.set_defaults(func=cmd_learn)
+
+
+def cmd_learn(args: argparse.Namespace) -> int:
+    """``precomp learn --machine M -o models/ --minutes 60 --budget-min 20``."""
+    check.output_dir(args.output, "-o")
+    check.output_dir(args.data, "--data")
+    check.minutes(args.minutes, out_dir=args.data or args.output)
+    check.positive(args.budget_min, "--budget-min", "minutes")
+    check.seed(args.seed)
+    check.workers(args.workers)
+    machine = load_machine(args.machine or "xy_linear_motor")
+
+    def say(message: str) -> None:
+        if not args.no_progress:
+            print(f"learn: {message}", file=sys.stderr)
+
+    report = learn(
+        args.output,
+        machine,
+        args.minutes,
+        args.budget_min * 60.0,
+        data_dir=args.data,
+        seed=args.seed,
+        workers=args.workers,
+        progress=say,
+        bars=not args.no_progress,
+    )
+    if args.json:
+        print_json(report)
+        return 0
+    print(f"models: {report['models']}  machine {machine.name}, {report['runs']} runs, {report['minutes']:g} min")
+    lti = ", ".join(f"{a} {v:.2f}" for a, v in report["lti"]["rms_um"].items())
+    print(f"LTI free-run error on the data: {lti} um RMS")
+    print_error_tables(report)
+    print("time: " + ", ".join(f"{k} {v:.0f}" for k, v in report["timing_s"].items()))
     return 0

@@ -1,0 +1,143 @@
+"""``precomp learn``: a machine's models in one step: data, the LTI model, both axes' ANNs within a budget, a report.
+
+``learn(out_dir, machine, minutes, budget_s)`` collects the identification data set on a simulated machine (or takes
+the folder of runs given, e.g. imported from an external machine's logs with ``precomp import --plan``), identifies
+the closed loop's LTI model (``lti.json``), trains one ANN per axis within ``budget_s`` of wall-clock time
+(``ann_<axis>.pt``, ``metadata.json``) and validates the models as ``precomp validate-models`` does: prediction
+errors on the ANN's validation split and, on machines precomp can run, on the test parts' baselines.
+Every file is written under a temporary name and renamed; a data set already in the data folder is resumed.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from precomp.errors import PrecompError
+from precomp.ident.ann import read_runs, save_models, train_models
+from precomp.ident.bundle import ModelBundle
+from precomp.ident.io import expand_data_paths, machine_of_runs, model_metadata, read_metadata
+from precomp.ident.lti import SubspaceIdentifier
+from precomp.ident.validate import geometry_baselines, validation_split
+from precomp.machine import Machine
+from precomp.workflows.collect import MANIFEST, collect
+
+#: ``progress(message)``: one line on what learn is doing now
+Progress = Callable[[str], None]
+
+
+def learn(
+    out_dir: str | Path,
+    machine: Machine,
+    minutes: float,
+    budget_s: float,
+    data_dir: str | Path | None = None,
+    seed: int = 0,
+    workers: int = 1,
+    progress: Progress | None = None,
+    bars: bool = False,
+) -> dict[str, Any]:
+    """Models of ``machine`` in ``out_dir``; returns the identification report.
+
+    ``data_dir`` (default ``out_dir/data``): a complete data set there is used as it is (any machine: it must be
+    ``machine``'s); otherwise ``minutes`` of motion are collected into it (resumable), which needs a machine precomp
+    can run. ``budget_s``: wall-clock seconds for training both axes (each axis gets the budget divided by the
+    axes trained at a time, ``workers``). ``seed``: the data set's and the training's. ``bars``: tqdm bars.
+    """
+    if not budget_s > 0:
+        raise PrecompError(f"learn: the training budget must be positive, got {budget_s} s", option="budget_min")
+    out = Path(out_dir)
+    data = Path(data_dir) if data_dir is not None else out / "data"
+    say = progress or (lambda message: None)
+    timing: dict[str, float] = {}
+    t0 = time.perf_counter()
+    if not _complete(data):
+        say(f"collecting {minutes:g} min of identification data on {machine.name} into {data}")
+        collect(data, minutes, seed=seed, workers=workers, machine=machine, progress=bars)
+    timing["data_s"] = time.perf_counter() - t0
+    paths = expand_data_paths([data], ".mcap")
+    runs = read_runs(paths, progress=bars)
+    recorded = machine_of_runs(runs)
+    if recorded["preset_hash"] not in (None, machine.preset_hash):
+        raise PrecompError(
+            f"{data}: runs made on machine {recorded['machine']} (hash {recorded['preset_hash']}), not on "
+            f"{machine.name} (hash {machine.preset_hash})",
+            option="machine",
+        )
+    t1 = time.perf_counter()
+    say(f"identifying the LTI model from {len(runs)} runs")
+    lti_report = _identify(runs, paths, out / "lti.json")
+    timing["identify_s"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    axes = list(runs[0].reference.axes)
+    say(f"training {', '.join(axes)} within {budget_s:.0f} s")
+    models = _train_within(runs, axes, budget_s, workers, seed, bars)
+    save_models(models, out, paths, generation=1, generations=1)
+    timing["train_s"] = time.perf_counter() - t2
+    t3 = time.perf_counter()
+    say("validating the models")
+    report = _validate(out, machine, paths, bars)
+    timing["validate_s"] = time.perf_counter() - t3
+    return {
+        "models": str(out),
+        "data": str(data),
+        "machine": {"machine": machine.name, "preset_hash": machine.preset_hash},
+        "runs": len(runs),
+        "minutes": round(sum(r.reference.duration_s for r in runs) / 60.0, 3),
+        "budget_s": budget_s,
+        "lti": lti_report,
+        "ann": {a: read_metadata(out / "metadata.json")["axes"][a]["validation"] for a in axes},
+        **report,
+        "timing_s": {k: round(v, 2) for k, v in timing.items()},
+    }
+
+
+def _train_within(runs: list, axes: list[str], budget_s: float, workers: int, seed: int, bars: bool) -> dict:
+    """The axes' models, trained within ``budget_s`` of wall-clock time in all.
+
+    In parallel (``workers`` ≥ 2 and several axes) each axis gets the whole budget for its epochs. One after the
+    other, each axis gets an equal share of what is left, less the setup time (windows, statistics) the axis
+    before it took beyond its share, so that the total keeps to the budget.
+    """
+    if workers > 1 and len(axes) > 1:
+        return train_models(runs, axes, bars, workers, seed=seed, max_time_s=budget_s)
+    models: dict = {}
+    left, setup = budget_s, 0.0
+    for i, axis in enumerate(axes):
+        share = max(1.0, left / (len(axes) - i) - setup)
+        t0 = time.perf_counter()
+        models.update(train_models(runs, [axis], bars, 1, seed=seed, max_time_s=share))
+        took = time.perf_counter() - t0
+        setup, left = max(0.0, took - share), left - took
+    return models
+
+
+def _complete(data: Path) -> bool:
+    """Whether ``data`` holds a finished data set (``dataset.json`` says so, as collect and import write it)."""
+    manifest = data / MANIFEST
+    return manifest.is_file() and bool(read_metadata(manifest).get("complete"))
+
+
+def _identify(runs: list, paths: list[Path], out: Path) -> dict[str, Any]:
+    """Identify, save and summarise the LTI model: free-run error per axis (µm RMS) and the fit's poles."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the fit report lists them
+        model = SubspaceIdentifier(progress=False).fit(runs)
+    model = model.with_meta(**model_metadata(machine_of_runs(runs), paths))
+    model.save(out)
+    fit = model.fit_report()
+    return {"rms_um": {a: f["rms_um"] for a, f in fit.get("fit", {}).items()}, "order": fit["order"]}
+
+
+def _validate(folder: Path, machine: Machine, paths: list[Path], bars: bool) -> dict[str, Any]:
+    """Both models' errors on the ANN's validation split and, where precomp can run the machine, on the test parts'
+    baselines (the keys of ``precomp validate-models --json``)."""
+    models = ModelBundle.load(folder, machine)
+    out: dict[str, Any] = {"validation": validation_split(models, paths, bars)}
+    if machine.can_run:
+        geo = geometry_baselines(models, machine, progress=bars)
+        out["geometries_by_amax"] = geo["by_amax"]
+    return out

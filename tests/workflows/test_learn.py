@@ -1,0 +1,63 @@
+"""``precomp learn``: data, LTI model, both ANNs within the budget and the error report, in one command."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+from pathlib import Path
+
+import pytest
+
+from precomp.cli import main
+from precomp.ident.bundle import ModelBundle
+
+BUDGET_MIN = 0.25  # 15 s for both axes
+
+
+@pytest.fixture(scope="module")
+def learned(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("learn") / "models"
+    argv = ["learn", "-o", str(out), "--minutes", "0.5", "--budget-min", str(BUDGET_MIN), "--no-progress", "--json"]
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(argv) == 0
+    return out, json.loads(buf.getvalue())
+
+
+def test_learn_writes_models_of_its_machine_and_reports_their_errors(learned: tuple[Path, dict]) -> None:
+    out, report = learned
+    machine, models = ModelBundle.load_with_machine(out)
+    assert machine.name == "xy_linear_motor" and models.lti is not None and set(models.ann) == {"x", "y"}
+    assert (out / "data" / "dataset.json").is_file()  # the data set it collected, beside the models by default
+    for axis in ("x", "y"):
+        assert 0 < report["ann"][axis]["std_um"] < 50  # a trained model, not a constant
+        assert set(report["validation"]["ann"][axis]) >= {"mean_um", "std_um"}
+    assert len(report["geometries_by_amax"]) == 2  # the test parts' baselines at a_max 1 and 3
+    assert report["timing_s"]["train_s"] <= BUDGET_MIN * 60 * 1.25  # within the budget, setup included
+
+
+def test_learn_reuses_a_complete_data_set(learned: tuple[Path, dict], tmp_path: Path, capsys) -> None:
+    out, _ = learned
+    again = tmp_path / "again"
+    argv = ["learn", "-o", again, "--data", out / "data", "--minutes", "0.5", "--budget-min", "0.1"]
+    assert main([str(a) for a in [*argv, "--no-progress", "--json"]]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["timing_s"]["data_s"] < 1.0 and report["data"] == str(out / "data")
+
+
+def test_learn_refuses_another_machines_data_and_an_external_machine_without_data(
+    learned: tuple[Path, dict], tmp_path: Path, capsys
+) -> None:
+    out, _ = learned
+    argv = ["learn", "-o", tmp_path / "m", "--data", out / "data", "--machine", "xy_heavy_gantry", "--no-progress"]
+    assert main([str(a) for a in argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "xy_linear_motor" in err[0] and "xy_heavy_gantry" in err[0]
+    machine_file = tmp_path / "lab.toml"
+    main(["machine", "new", str(machine_file)])
+    capsys.readouterr()
+    assert main(["learn", "-o", str(tmp_path / "n"), "--machine", str(machine_file), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "precomp excite" in err[0]
+    assert not (tmp_path / "n" / "lti.json").exists()
