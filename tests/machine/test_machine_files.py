@@ -42,6 +42,26 @@ def test_a_second_simulated_xy_machine_is_bundled_and_differs() -> None:
 
 
 @pytest.mark.parametrize(
+    "name", [n for n in bundled_presets() if load_preset(n)["machine"]["kind"] == "simulated_stage"]
+)
+def test_every_simulated_xy_machine_tracks_a_circle_within_its_limits(name: str) -> None:
+    machine = load_machine(name)
+    t = np.arange(0.0, 1.0, 1 / 400.0)
+    ramp = np.clip(np.minimum(t, 1.0 - t) / 0.25, 0, 1)
+    ramp = ramp * ramp * (3 - 2 * ramp)  # smoothstep in and out of a 10 mm circle at 2 Hz, from rest to rest
+    phase = 2 * np.pi * 2.0 * t
+    ref = Trajectory(np.column_stack([0.01 * np.sin(phase) * ramp, 0.01 * (1 - np.cos(phase)) * ramp]), 400.0)
+    assert machine.check(ref) == []
+    run = machine.run(ref, seed=1)
+    assert not run.limiter.any()
+    # the output lags the streamed reference by a few samples (the setpoint delay and the loop): the best-aligned
+    # error says it follows, and not perfectly
+    error = min(np.abs(run.measured[k:] - ref.r[: ref.n - k]).max() for k in range(6))
+    assert 1e-7 < error < 0.5e-3, f"{name}: {error * 1e6:.1f} µm"  # of a 10 mm circle at 0.13 m/s
+    assert np.array_equal(machine.run(ref, seed=1).measured, run.measured)
+
+
+@pytest.mark.parametrize(
     ("change", "needle"),
     [
         (lambda p: p.pop("machine"), "no [machine] table"),
