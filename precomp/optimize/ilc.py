@@ -52,6 +52,7 @@ class AnnILCSettings:
     step: float
     lowpass_hz: float
     lowpass_order: int
+    memory: int
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,8 @@ class RefineSettings:
         for name, t in (("ilc", self.ilc), ("lti", self.lti)):
             if not t.step > 0 or not t.lowpass_hz >= 0 or t.lowpass_order < 1:
                 raise PrecompError(f"refine.toml [{name}]: need step > 0, lowpass_hz >= 0 and lowpass_order >= 1")
+        if self.ilc.memory < 0:
+            raise PrecompError(f"refine.toml [ilc]: memory must be >= 0 (0: every trial), got {self.ilc.memory}")
         if not self.lti.weight_input >= 0:
             raise PrecompError(f"refine.toml [lti]: weight_input must be >= 0, got {self.lti.weight_input}")
         if self.trials.max_backtracks < 0 or self.floor.seeds < 2 or self.floor.first_seed < 0:
@@ -305,7 +308,8 @@ class AnnILC:
     def bias(self, references: Sequence[np.ndarray], measured: Sequence[np.ndarray]) -> np.ndarray:
         """b = step · lowpass(ē) (N, 2), m."""
         cfg = self.settings.ilc
-        e = mean_residual(references, measured, self.models)
+        m = len(references) if cfg.memory <= 0 else cfg.memory
+        e = mean_residual(references[-m:], measured[-m:], self.models)
         return cfg.step * lowpass(e, self.problem.rate_hz, cfg.lowpass_hz, cfg.lowpass_order)
 
     def update(

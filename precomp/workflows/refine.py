@@ -108,6 +108,7 @@ class Trial:
     alpha: float = 1.0
     note: str = ""
     update_s: float = 0.0
+    predicted_next: ContourMetrics | None = None
 
 
 @dataclass
@@ -156,7 +157,8 @@ class RefineResult:
             "time_s": self.final_reference.duration_s,
             "final_seed": self.final_seed,
             "trials": [
-                {"trial": t.trial, "seed": t.seed, "alpha": t.alpha, "note": t.note, "update_s": t.update_s}
+                {"trial": t.trial, "seed": t.seed, "alpha": t.alpha, "note": t.note, "update_s": t.update_s,
+                 "predicted_next": None if t.predicted_next is None else _um(t.predicted_next)}
                 for t in self.trials
             ],
             "notes": self.notes,
@@ -239,9 +241,10 @@ def refine(
         say(f"trial {k}: measured L2 {measured.l2_m * 1e6:.2f} µm, L∞ {measured.linf_m * 1e6:.2f} µm; updating")
         t0 = time.perf_counter()
         step: Update = ilc.update(refs, outs, progress)
+        pred = l1_l2_linf(Trajectory(step.predicted, rate_hz=rate), contour)
         records.append(
             Trial(k, seed0 + k - 1, ref, measured, measured.linf_m <= problem.tol_m, step.alpha, step.note,
-                  time.perf_counter() - t0)  # fmt: skip
+                  time.perf_counter() - t0, pred)  # fmt: skip
         )
         refs.append(step.r)
     final_ref = Trajectory(refs[-1], rate_hz=rate, meta={**r0.meta, "method": f"precomp refine ({method})",

@@ -35,6 +35,9 @@ LIMITS = Limits.from_values([-0.19, 0.19], 1.5, 40.0)
 RATE = 400.0
 MODEL_HZ, PLANT_HZ, ZETA = 10.0, 9.0, 0.6  # the models' bandwidth; the plant's, 10 % slower: what ILC must learn
 NOISE_M = 0.4e-6  # RMS of the plant's additive run-to-run noise per axis
+# stage 2 with a light smoothness penalty: with the package's (1) stage 2's own optimum on this sharp toy corner is
+# ~1.2 µm even through the exact plant, above the noise floor the test is about
+OPTIMIZER = default_settings().with_stage2(smooth_weight=0.01)
 
 
 def second_order(freq_hz: float, zeta: float) -> LTIModel:
@@ -69,7 +72,7 @@ def setup():
     problem = toy.target_problem(target, LIMITS, 2.0, 0.5, TOL)
     model = toy.FIRModel.of_toy_axis(history=60, rate_hz=RATE, freq_hz=MODEL_HZ, damping=ZETA)
     start = Stage2Start(target, target, alpha)
-    first = solve_stage2(problem, (model, model), start, default_settings())
+    first = solve_stage2(problem, (model, model), start, OPTIMIZER)
     assert first.success
     return SimpleNamespace(problem=problem, model=model, start=start, r0=first.r, plant=Plant())
 
@@ -92,7 +95,7 @@ def noise_floor(setup, r: np.ndarray) -> float:
 
 
 def test_model_based_ilc_reaches_the_noise_floor_within_the_limits(setup) -> None:
-    ilc = AnnILC(setup.problem, (setup.model, setup.model), setup.start)
+    ilc = AnnILC(setup.problem, (setup.model, setup.model), setup.start, optimizer=OPTIMIZER)
     refs, l2 = trials(setup, ilc)
     fl = noise_floor(setup, refs[-1])
     assert l2[0] > 4 * fl  # the model's error is well above the floor on the first try
