@@ -21,6 +21,7 @@ from precomp import _config, excite, geometry, logs
 from precomp.errors import PrecompError
 from precomp.feedforward.config import FEEDFORWARD_TOML, HYBRID_TOML, FeedforwardConfig, HybridConfig
 from precomp.ident import ann, lti, validate
+from precomp.optimize import ilc as optimize_ilc
 from precomp.optimize import settings as optimize_settings
 from precomp.optimize.settings import OptimizerSettings, ProblemSettings, Stage1Settings, Stage2Settings
 from precomp.trajectory import DEFAULT_RATE_HZ
@@ -50,6 +51,7 @@ CONFIGS: list[tuple[Path, type, Callable[[Path], Any]]] = [
     (FEEDFORWARD_TOML, FeedforwardConfig, FeedforwardConfig.load),
     (HYBRID_TOML, HybridConfig, HybridConfig.load),
     (precomp.job.CONFIG_PATH, precomp.job.JobSettings, precomp.job.JobSettings.load),
+    (optimize_ilc.CONFIG_PATH, optimize_ilc.RefineSettings, optimize_ilc.RefineSettings.load),
 ]
 
 

@@ -219,6 +219,10 @@ def cmd_train(args: argparse.Namespace) -> int:
             f"  {axis}: {a['file']}  validation error mean {v['mean_um']:+.2f} um, std {v['std_um']:.2f} um "
             f"({len(v['runs'])} runs, {v['n_samples']} samples), {a['epochs_run']} epochs in {a['train_time_s']:.0f} s"
         )
+        per = a["periodic"]
+        shown = ", ".join(f"{p * 1e3:g}" for p in per["position_m"]) or "none"
+        ripple = ", ".join(f"{p * 1e3:g}" for p in per["force_m"]) or "none"
+        print(f"     periodic features: position {shown} mm, force ripple {ripple} mm ({per['from']})")
     return 0
 
 

@@ -130,7 +130,10 @@ def _check_options(args: argparse.Namespace, source: object) -> None:
 def _print_table(result: RefineResult, written: str | None) -> None:
     """One line per trial and for the final run: L1 / L2 / L∞ in µm, × floor, % over the same-time baseline."""
     f, b = result.floor, result.baseline
-    print(f"{result.contour} ({result.method}), time {result.final_reference.duration_s:.3f} s, μ {result.tol_m * 1e6:g} µm")
+    print(
+        f"{result.contour} ({result.method}), time {result.final_reference.duration_s:.3f} s, "
+        f"μ {result.tol_m * 1e6:g} µm"
+    )
     print(f"  floor     L1 {f.l1_m * 1e6:.2f}  L2 {f.l2_m * 1e6:.2f}  L∞ {f.linf_m * 1e6:.2f} µm")
     print(f"  baseline  L1 {b.l1_m * 1e6:.2f}  L2 {b.l2_m * 1e6:.2f}  L∞ {b.linf_m * 1e6:.2f} µm (same time)")
     rows = [(f"trial {t.trial}", t.measured, t.note) for t in result.trials] + [("final", result.final, "")]
@@ -140,8 +143,8 @@ def _print_table(result: RefineResult, written: str | None) -> None:
         x = times_floor(m, f)
         print(
             f"  {label:<9} L1 {m.l1_m * 1e6:.2f}  L2 {m.l2_m * 1e6:.2f}  L∞ {m.linf_m * 1e6:.2f} µm  "
-            f"(× floor {x['l1']:.2f} / {x['l2']:.2f} / {x['linf']:.2f}; improvement {imp['l1']:.1f} / {imp['l2']:.1f} / "
-            f"{imp['linf']:.1f} %)" + (f"  [{note}]" if note else "")
+            f"(× floor {x['l1']:.2f} / {x['l2']:.2f} / {x['linf']:.2f}; "
+            f"improvement {imp['l1']:.1f} / {imp['l2']:.1f} / {imp['linf']:.1f} %)" + (f"  [{note}]" if note else "")
         )
     if written:
         print(f"wrote {written}")

@@ -54,6 +54,7 @@ from precomp.errors import PrecompError
 from precomp.ident.io import check_machine, machine_of_runs, model_metadata, write_metadata
 from precomp.logs import read_run
 from precomp.machine import setpoints
+from precomp.machine.presets import motor_periods
 from precomp.trajectory import DEFAULT_RATE_HZ
 
 if TYPE_CHECKING:
@@ -78,6 +79,7 @@ class ANNModelSettings:
     lag: int
     leaky_slope: float
     normalisation: str
+    periodic_from: str
     periodic_position_m: tuple[float, ...]
     periodic_force_m: tuple[float, ...]
     periodic_taps: int
@@ -474,6 +476,9 @@ class AxisModel:
             int(m.periodic_stride if periodic_stride is None else periodic_stride),
             self.rate_hz,
         )
+        # periods given here are kept; else ``fit`` takes the machine's (ann.toml periodic_from = "machine")
+        given = periodic_position_m is not None or periodic_force_m is not None
+        self.periodic_from = "given" if given else str(m.periodic_from)
         self.limited_setpoints = bool(t.limited_setpoints if limited_setpoints is None else limited_setpoints)
         self.device = device
         self.progress = progress
@@ -548,6 +553,8 @@ class AxisModel:
             "axis": axis if isinstance(axis, str) else runs[0].reference.axes[axis],
             "limited_setpoints": self.limited_setpoints,
         }
+        if self.periodic_from == "machine":
+            self.periodic, self.meta["periodic_from"] = _machine_periodic(runs, axis, self.periodic)
         return self.fit_series(series, names=[_run_name(run, k) for k, run in enumerate(runs)])
 
     def fit_series(
@@ -991,6 +998,23 @@ def _mlp_inputs(w: np.ndarray, relative: bool, position: bool, increments: bool)
     return np.concatenate([rel[:, :-1], w[:, -1:]], axis=1) if position else rel
 
 
+def _machine_periodic(runs: Sequence[Run], axis: str | int, listed: PeriodicFeatures) -> tuple[PeriodicFeatures, str]:
+    """The periodic features of ``axis`` at the periods the runs' machine file gives
+    (:func:`precomp.machine.presets.motor_periods`), and where they came from; none where the runs carry no machine
+    file or it gives no periods."""
+    preset = runs[0].meta.get("preset")
+    if not isinstance(preset, dict):
+        return PeriodicFeatures(
+            (), (), listed.taps, listed.stride, listed.rate_hz
+        ), "none: the runs carry no machine file"
+    names = list(preset["machine"]["axes"])
+    index = axis if isinstance(axis, int) else names.index(axis)
+    periods = motor_periods(preset)
+    position, force = tuple(periods["position_m"][index]), tuple(periods["force_m"][index])
+    source = f"machine {preset['machine']['name']}" if position or force else "none: the machine file gives none"
+    return PeriodicFeatures(position, force, listed.taps, listed.stride, listed.rate_hz), source
+
+
 def _linear_regressors(w: np.ndarray, periodic: PeriodicFeatures | None) -> np.ndarray:
     """Regressors of the fixed linear part for windows (B × history, m): window - newest, 1, periodic features."""
     cols = [w - w[:, -1:], np.ones((len(w), 1))]
@@ -1180,6 +1204,11 @@ def save_models(
             "epochs_run": model.meta["epochs_run"],
             "n_train_samples": model.meta["n_train_samples"],
             "device": model.meta["device"],
+            "periodic": {
+                "position_m": list(model.periodic.position_m),
+                "force_m": list(model.periodic.force_m),
+                "from": model.meta.get("periodic_from", "given"),
+            },
         }
     meta = {
         **common,

@@ -156,3 +156,33 @@ def preset_jerk(preset: dict[str, Any]) -> np.ndarray | None:
     if jerk is None:
         return None
     return np.broadcast_to(np.asarray(jerk, dtype=float), (len(preset["machine"]["axes"]),)).astype(float)
+
+
+def motor_periods(preset: dict[str, Any]) -> dict[str, list[list[float]]]:
+    """The position periods (m) of each axis's motor forces that precomp's models have features for:
+    ``{"position_m": [[...], ...], "force_m": [[...], ...]}``, one list per axis.
+
+    ``position_m``: forces that depend on the position alone (cogging): ``[motor] magnet_pitch_m`` and its second
+    harmonic (a detent force is not a pure sine), or, for a simulated stage, its ``[cogging]`` period and the
+    harmonics that table gives. ``force_m``: a ripple in proportion to the motor force, at ``[motor]
+    pole_pair_period_m`` or a simulated stage's ``[ripple]`` period. Empty lists where the file says nothing.
+    """
+    n = len(preset["machine"]["axes"])
+    motor = preset.get("motor", {})
+
+    def per_axis(value: Any) -> list[float]:
+        return [float(v) for v in np.broadcast_to(np.asarray(value, dtype=float), (n,))]
+
+    position: list[list[float]] = [[] for _ in range(n)]
+    force: list[list[float]] = [[] for _ in range(n)]
+    if "magnet_pitch_m" in motor:
+        position = [[p, p / 2] for p in per_axis(motor["magnet_pitch_m"])]
+    elif preset["machine"]["kind"] == "simulated_stage" and preset.get("cogging", {}).get("enabled", False):
+        table = preset["cogging"]
+        orders = [k + 1 for k, amp in enumerate(table.get("harmonics", [1.0])) if amp]
+        position = [[p / k for k in orders] for p in per_axis(table["period_m"])]
+    if "pole_pair_period_m" in motor:
+        force = [[p] for p in per_axis(motor["pole_pair_period_m"])]
+    elif preset["machine"]["kind"] == "simulated_stage" and preset.get("ripple", {}).get("enabled", False):
+        force = [[p] for p in per_axis(preset["ripple"]["period_m"])]
+    return {"position_m": position, "force_m": force}

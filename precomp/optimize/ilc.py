@@ -218,11 +218,16 @@ def contour_error(output_m: np.ndarray, contour: Contour) -> np.ndarray:
     return contour.at(c.progress_m) - np.asarray(output_m, dtype=float)
 
 
-def mean_residual(references: Sequence[np.ndarray], measured: Sequence[np.ndarray], models: Sequence[Any]) -> np.ndarray:
+def mean_residual(
+    references: Sequence[np.ndarray], measured: Sequence[np.ndarray], models: Sequence[Any]
+) -> np.ndarray:
     """ē (N, 2) m: the mean over trials of y_j − γ(r_j), γ the (uncorrected) models' prediction."""
     if not references or len(references) != len(measured):
         raise PrecompError(f"ILC: need one measured output per reference, got {len(references)} and {len(measured)}")
-    res = [np.asarray(y, dtype=float) - predict(models, np.asarray(r, dtype=float)) for r, y in zip(references, measured, strict=True)]
+    res = [
+        np.asarray(y, dtype=float) - predict(models, np.asarray(r, dtype=float))
+        for r, y in zip(references, measured, strict=True)
+    ]
     return np.mean(res, axis=0)
 
 
@@ -313,7 +318,10 @@ class AnnILC:
         return cfg.step * lowpass(e, self.problem.rate_hz, cfg.lowpass_hz, cfg.lowpass_order)
 
     def update(
-        self, references: Sequence[np.ndarray], measured: Sequence[np.ndarray], progress: Callable[[str], None] | None = None
+        self,
+        references: Sequence[np.ndarray],
+        measured: Sequence[np.ndarray],
+        progress: Callable[[str], None] | None = None,
     ) -> Update:
         """The next reference after the trials so far (``references[j]`` played, ``measured[j]`` its output)."""
         b = self.bias(references, measured)
@@ -392,7 +400,10 @@ class LiftedILC:
         self.G = lifted_response(lti, n, problem.rate_hz)
 
     def update(
-        self, references: Sequence[np.ndarray], measured: Sequence[np.ndarray], progress: Callable[[str], None] | None = None
+        self,
+        references: Sequence[np.ndarray],
+        measured: Sequence[np.ndarray],
+        progress: Callable[[str], None] | None = None,
     ) -> Update:
         """The next reference after the latest trial (``references[-1]`` played, ``measured[-1]`` its output)."""
         cfg = self.settings.lti

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -137,7 +136,11 @@ class RefineResult:
             "floor": _um(self.floor),
             "baseline": _um(self.baseline),
             "trials": [
-                {"trial": t.trial, "measured": _um(t.measured), "improvement_pct": improvement(t.measured, self.baseline)}
+                {
+                    "trial": t.trial,
+                    "measured": _um(t.measured),
+                    "improvement_pct": improvement(t.measured, self.baseline),
+                }
                 for t in self.trials
             ],
             "final": {
@@ -157,8 +160,14 @@ class RefineResult:
             "time_s": self.final_reference.duration_s,
             "final_seed": self.final_seed,
             "trials": [
-                {"trial": t.trial, "seed": t.seed, "alpha": t.alpha, "note": t.note, "update_s": t.update_s,
-                 "predicted_next": None if t.predicted_next is None else _um(t.predicted_next)}
+                {
+                    "trial": t.trial,
+                    "seed": t.seed,
+                    "alpha": t.alpha,
+                    "note": t.note,
+                    "update_s": t.update_s,
+                    "predicted_next": None if t.predicted_next is None else _um(t.predicted_next),
+                }
                 for t in self.trials
             ],
             "notes": self.notes,
@@ -243,8 +252,17 @@ def refine(
         step: Update = ilc.update(refs, outs, progress)
         pred = l1_l2_linf(Trajectory(step.predicted, rate_hz=rate), contour)
         records.append(
-            Trial(k, seed0 + k - 1, ref, measured, measured.linf_m <= problem.tol_m, step.alpha, step.note,
-                  time.perf_counter() - t0, pred)  # fmt: skip
+            Trial(
+                k,
+                seed0 + k - 1,
+                ref,
+                measured,
+                measured.linf_m <= problem.tol_m,
+                step.alpha,
+                step.note,
+                time.perf_counter() - t0,
+                pred,
+            )  # fmt: skip
         )
         refs.append(step.r)
     final_ref = Trajectory(refs[-1], rate_hz=rate, meta={**r0.meta, "method": f"precomp refine ({method})",
@@ -395,22 +413,27 @@ def next_reference(
     run = read_run(log_path)
     written = load_trajectory(sf.ref(k))
     _check_log(run, written, state, log_path, k)
-    shutil.copyfile(log_path, sf.log(k)) if log_path.resolve() != sf.log(k).resolve() else None
+    if log_path.resolve() != sf.log(k).resolve():
+        with atomic_write(sf.log(k), "wb") as fh:
+            fh.write(log_path.read_bytes())
     refs = [load_trajectory(sf.ref(j)).r for j in range(1, k + 1)]
     outs = [read_run(sf.log(j)).measured for j in range(1, k + 1)]
     with np.load(sf.path / "start.npz") as z:
         start = Stage2Start(z["target"], refs[-1], z["alpha"])
-    ilc = updater(state["method"], problem, models, start, settings or refine_settings(), optimizer or default_settings())
+    ilc = updater(
+        state["method"], problem, models, start, settings or refine_settings(), optimizer or default_settings()
+    )
     step = ilc.update(refs, outs, progress)
     measured = l1_l2_linf(Trajectory(outs[-1], rate_hz=problem.rate_hz), problem.contour)
     record = {"trial": k, "measured": _um(measured), "alpha": step.alpha, "note": step.note}
-    nxt = Trajectory(step.r, rate_hz=problem.rate_hz, meta={"method": f"precomp refine ({state['method']})", "trial": k + 1})
-    if check_limits(nxt, problem.limits):  # backtrack() guarantees it; a last check before a file is written
-        raise PrecompError(f"refine: the next reference breaks the machine's limits ({check_limits(nxt, problem.limits)[0].describe()})")
+    nxt = Trajectory(
+        step.r, rate_hz=problem.rate_hz, meta={"method": f"precomp refine ({state['method']})", "trial": k + 1}
+    )
+    broken = check_limits(nxt, problem.limits)  # backtrack() guarantees none; a last check before writing
+    if broken:
+        raise PrecompError(f"refine: the next reference breaks the machine's limits ({broken[0].describe()})")
     sf.write_reference(k + 1, nxt)
     state["trials"].append(record)
     state["pending"] = k + 1
     write_json(sf.state_file, state)
     return record, sf.next_csv
-
-

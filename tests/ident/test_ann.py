@@ -11,6 +11,7 @@ import pytest
 from precomp.errors import PrecompError
 from precomp.ident import ann
 from precomp.logs import Run
+from precomp.machine.presets import load_preset
 from precomp.trajectory import Trajectory
 
 torch = pytest.importorskip("torch")
@@ -65,7 +66,9 @@ def _run(n: int, seed: int, rate_factor: int = 1, meta: dict | None = None) -> R
 
 @pytest.fixture(scope="module")
 def runs() -> list[Run]:
-    return [_run(1200, seed) for seed in range(8)]
+    # the runs carry a machine file as collected runs do: the default machine's, whose 4 mm cogging pitch is the
+    # stand-in machine's (the periodic features take their periods from it)
+    return [_run(1200, seed, meta={"preset": load_preset()}) for seed in range(8)]
 
 
 @pytest.fixture(scope="module")
@@ -184,9 +187,25 @@ def test_absolute_normalisation_also_trains(runs: list[Run]):
         ann.AxisModel(normalisation="log")
 
 
+def test_the_periodic_features_take_the_periods_of_the_runs_machine(runs: list[Run]):
+    default = ann.AxisModel(epochs=1, seed=0, normalisation="linear", **SMALL).fit(runs[:3], "y")
+    assert (default.periodic.position_m, default.periodic.force_m) == ((0.004, 0.002), (0.024,))
+    assert default.meta["periodic_from"] == "machine xy_linear_motor"
+    gantry = [
+        Run(r.reference, r.measured, r.limiter, {**r.meta, "preset": load_preset("xy_heavy_gantry")}) for r in runs
+    ]
+    other = ann.AxisModel(epochs=1, seed=0, normalisation="linear", **SMALL).fit(gantry[:3], "x")
+    assert (other.periodic.position_m, other.periodic.force_m) == ((0.005, 0.0025), (0.03,))
+    bare = [Run(r.reference, r.measured, r.limiter, {"name": r.meta["name"]}) for r in runs]
+    none = ann.AxisModel(epochs=1, seed=0, normalisation="linear", **SMALL).fit(bare[:3], "x")
+    assert none.periodic.count(none.history) == 0 and none.meta["periodic_from"].startswith("none")
+    given = ann.AxisModel(epochs=1, seed=0, normalisation="linear", periodic_position_m=[0.01], **SMALL)
+    assert given.fit(gantry[:3], "x").periodic.position_m == (0.01,)  # periods given are kept
+
+
 def test_linear_normalisation_holds_the_least_squares_fit(runs: list[Run]):
     m = ann.AxisModel(epochs=1, seed=0, normalisation="linear", **SMALL).fit(runs[:4], "x")
-    assert m.net_.periodic == m.periodic and m.periodic.position_m  # ann.toml's default: periodic features on
+    assert m.net_.periodic == m.periodic and m.periodic.position_m  # periods from the runs' machine file
     train = [r for r in runs[:4] if r.meta["name"] in set(m.meta["train_runs"])]
     w = np.concatenate([ann.windows(r.reference.r[:, 0], 40, 1) for r in train])
     y = np.concatenate([r.measured[:, 0] for r in train]) - w[:, -1]
@@ -343,8 +362,6 @@ def _machine_meta(preset: dict) -> dict:
 
 
 def test_model_for_another_preset_is_refused(tmp_path):
-    from precomp.machine.presets import load_preset
-
     preset = load_preset()
     other = {**preset, "limits": {**preset["limits"], "velocity_m_s": 1.0}}
     runs = [_run(400, seed, meta=_machine_meta(preset)) for seed in range(3)]
@@ -369,7 +386,6 @@ def test_cli_train_writes_models_and_metadata(tmp_path, capsys):
     from precomp.cli import main
     from precomp.ident.io import read_metadata
     from precomp.logs import write_run
-    from precomp.machine.presets import load_preset
 
     meta = _machine_meta(load_preset())
     data = tmp_path / "data"

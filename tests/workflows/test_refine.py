@@ -1,0 +1,150 @@
+"""precomp refine (precomp.workflows.refine): the floor, the loop's JSON, limits at every trial, and the external
+path's round trip with the simulated machine treated as external (its logs refused when of another part or
+machine). The optimizer is stood in for by the same-time baseline, so that the tests take seconds."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from precomp.cli import main
+from precomp.cli._common import resolve_part
+from precomp.errors import PrecompError
+from precomp.geometry import load_part
+from precomp.ident.bundle import ModelBundle
+from precomp.logs import write_run
+from precomp.optimize.problem import ContourProblem
+from precomp.optimize.stage2 import Stage2Start
+from precomp.trajectory import baseline, check_limits
+from precomp.trajectory import load as load_trajectory
+from precomp.workflows import refine as wf
+
+TIME_S = 1.875  # letter r's optimized time at a_max 1
+
+
+@pytest.fixture(scope="module")
+def bundle():
+    pytest.importorskip("torch")
+    return ModelBundle.load_with_machine(None, None)
+
+
+@pytest.fixture(scope="module")
+def problem(bundle):
+    machine, models = bundle
+    part = load_part(resolve_part("letter_r"), limits=machine.limits)
+    return ContourProblem.create(part.contours[0], machine.limits, 1.0, None, None, models.rate_hz)
+
+
+@pytest.fixture(autouse=True)
+def first_try_is_the_baseline(monkeypatch):
+    """optimize_contour and stage 1 replaced by the same-time baseline (its own target): no solver runs."""
+
+    def optimize_contour(problem, models, settings=None, progress=None, lower_bound=False):
+        ref = baseline(problem.contour, TIME_S, problem.rate_hz)
+        return SimpleNamespace(reference=ref, message="ok")
+
+    def stage2_start(problem, models, settings, n):
+        ref = baseline(problem.contour, TIME_S, problem.rate_hz)
+        s = np.minimum(np.arange(ref.n) / problem.rate_hz * problem.contour.length / TIME_S, problem.contour.length)
+        return Stage2Start(ref.r, ref.r, problem.contour.tangent_angle(s))
+
+    monkeypatch.setattr(wf, "optimize_contour", optimize_contour)
+    monkeypatch.setattr(wf, "stage2_start", stage2_start)
+
+
+def test_the_floor_of_a_noise_free_machine_is_zero(problem) -> None:
+    ref = baseline(problem.contour, TIME_S, problem.rate_hz)
+
+    class Exact:
+        def run(self, reference, seed=0):
+            return SimpleNamespace(measured=reference.r.copy())
+
+    fl = wf.floor(Exact(), ref, problem.contour, [0, 1, 2])
+    assert fl.l2_m < 1e-12 and fl.linf_m < 1e-12
+    with pytest.raises(PrecompError, match="2 seeds"):
+        wf.floor(Exact(), ref, problem.contour, [0])
+
+
+def test_refine_reports_the_issues_shape_and_keeps_the_limits(bundle, problem) -> None:
+    machine, models = bundle
+    result = wf.refine(problem, machine, models, 2, method="lti", seed0=3)
+    out = result.to_json()
+    assert set(out) == {"floor", "baseline", "trials", "final"}
+    assert set(out["floor"]) == {"l1_um", "l2_um", "linf_um"} == set(out["baseline"])
+    assert [t["trial"] for t in out["trials"]] == [1, 2]
+    assert set(out["trials"][0]) == {"trial", "measured", "improvement_pct"}
+    assert set(out["trials"][0]["improvement_pct"]) == {"l1", "l2", "linf"}
+    assert set(out["final"]) == {"measured", "improvement_pct", "x_floor"} and set(out["final"]["x_floor"]) == {
+        "l2",
+        "linf",
+    }
+    assert 0 < out["floor"]["l2_um"] < out["baseline"]["l2_um"]
+    assert [t.seed for t in result.trials] == [3, 4] and result.final_seed == 5
+    for ref in [t.reference for t in result.trials] + [result.final_reference]:
+        assert check_limits(ref, machine.limits) == []
+    assert result.trials[1].measured.l2_m < result.trials[0].measured.l2_m  # the baseline is easy to improve
+
+
+def test_the_cli_prints_one_json_object(capsys, tmp_path) -> None:
+    out = tmp_path / "final.npz"
+    assert main(["refine", "letter_r", "--amax", "1", "--trials", "1", "--method", "lti", "--json", "--quiet",
+                 "-o", str(out)]) == 0  # fmt: skip
+    report = json.loads(capsys.readouterr().out)
+    assert set(report) == {"floor", "baseline", "trials", "final"} and len(report["trials"]) == 1
+    assert load_trajectory(out).n == round(TIME_S * 400) + 1
+
+
+def test_the_cli_refuses_bad_options_in_one_line(capsys, tmp_path) -> None:
+    assert main(["refine", "letter_r", "--amax", "1", "--trials", "0"]) == 2
+    assert "--trials" in capsys.readouterr().err
+    assert main(["refine", "letter_r", "--amax", "1"]) == 2
+    assert "--trials" in capsys.readouterr().err
+    assert main(["refine", "letter_r", "--amax", "1", "--state", str(tmp_path), "--trials", "2"]) == 2
+    assert "--state" in capsys.readouterr().err
+
+
+def _play(machine, folder, seed: int, path):
+    """Play ``folder/next.csv`` on the simulated machine and write its log as MCAP (what ``precomp import`` gives)."""
+    ref = load_trajectory(folder / "next.csv")
+    return write_run(machine.run(ref, seed=seed), path)
+
+
+def test_the_external_loop_round_trip_and_its_refusals(bundle, problem, tmp_path, capsys) -> None:
+    machine, models = bundle
+    state = tmp_path / "state"
+    args = ["refine", "letter_r", "--amax", "1", "--method", "lti", "--state", str(state), "--json", "--quiet"]
+    assert main(args) == 0
+    assert json.loads(capsys.readouterr().out)["trial"] == 1
+    first = load_trajectory(state / "next.csv")
+    log1 = _play(machine, state, 11, tmp_path / "t1.mcap")
+    assert main([*args, "--trial-log", str(log1)]) == 0
+    rec = json.loads(capsys.readouterr().out)
+    assert rec["trial"] == 1 and rec["measured"]["l2_um"] > 0
+    second = load_trajectory(state / "next.csv")
+    assert second.n == first.n and not np.allclose(second.r, first.r)
+    assert check_limits(second, machine.limits) == []
+    assert (state / "ref_002.npz").is_file() and (state / "trial_001.mcap").is_file()
+
+    # the log of trial 1 again (of another reference than trial 2's): refused in one line
+    with pytest.raises(PrecompError, match="differs from trial 2's"):
+        wf.next_reference(state, log1, problem, machine, models)
+    # a log of another part: refused
+    other = load_part(resolve_part("letter_u"), limits=machine.limits).contours[0]
+    run_u = machine.run(baseline(other, 2.0, problem.rate_hz), seed=0)
+    with pytest.raises(PrecompError, match="samples"):
+        wf.next_reference(state, write_run(run_u, tmp_path / "u.mcap"), problem, machine, models)
+    # trial 2's reference, but run on another machine: refused
+    run2 = machine.run(load_trajectory(state / "next.csv"), seed=12)
+    moved = dataclasses.replace(run2, meta={**run2.meta, "machine": "xy_other", "preset_hash": "0" * 16})
+    with pytest.raises(PrecompError, match="another|xy_other"):
+        wf.next_reference(state, write_run(moved, tmp_path / "m.mcap"), problem, machine, models)
+    assert main([*args, "--trial-log", str(tmp_path / "m.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert "xy_other" in err and len(err.strip().splitlines()) == 1
+    # the right log goes on
+    record, _ = wf.next_reference(state, write_run(run2, tmp_path / "t2.mcap"), problem, machine, models)
+    assert record["trial"] == 2 and (state / "ref_003.npz").is_file()
