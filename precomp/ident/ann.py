@@ -52,6 +52,7 @@ from precomp._files import atomic_write
 from precomp._workers import worker_pool
 from precomp.errors import PrecompError
 from precomp.ident.io import check_machine, machine_of_runs, model_metadata, write_metadata
+from precomp.ident.periods import estimate_periods
 from precomp.logs import read_run
 from precomp.machine import setpoints
 from precomp.machine.presets import motor_periods
@@ -554,7 +555,7 @@ class AxisModel:
             "limited_setpoints": self.limited_setpoints,
         }
         if self.periodic_from == "machine":
-            self.periodic, self.meta["periodic_from"] = _machine_periodic(runs, axis, self.periodic)
+            self.periodic, self.meta["periodic_from"] = _machine_periodic(runs, axis, self.periodic, series)
         return self.fit_series(series, names=[_run_name(run, k) for k, run in enumerate(runs)])
 
     def fit_series(
@@ -998,21 +999,25 @@ def _mlp_inputs(w: np.ndarray, relative: bool, position: bool, increments: bool)
     return np.concatenate([rel[:, :-1], w[:, -1:]], axis=1) if position else rel
 
 
-def _machine_periodic(runs: Sequence[Run], axis: str | int, listed: PeriodicFeatures) -> tuple[PeriodicFeatures, str]:
-    """The periodic features of ``axis`` at the periods the runs' machine file gives
-    (:func:`precomp.machine.presets.motor_periods`), and where they came from; none where the runs carry no machine
-    file or it gives no periods."""
+def _machine_periodic(
+    runs: Sequence[Run], axis: str | int, listed: PeriodicFeatures, series: Sequence[tuple[np.ndarray, np.ndarray]]
+) -> tuple[PeriodicFeatures, str]:
+    """The periodic features of ``axis`` and where their periods came from: the runs' machine file
+    (:func:`precomp.machine.presets.motor_periods`) where it gives any, else estimated from the axis's ``series``
+    (:func:`precomp.ident.periods.estimate_periods`; a cogging period found comes with its second harmonic, as the
+    machine file's magnet pitch does)."""
     preset = runs[0].meta.get("preset")
-    if not isinstance(preset, dict):
-        return PeriodicFeatures(
-            (), (), listed.taps, listed.stride, listed.rate_hz
-        ), "none: the runs carry no machine file"
-    names = list(preset["machine"]["axes"])
-    index = axis if isinstance(axis, int) else names.index(axis)
-    periods = motor_periods(preset)
-    position, force = tuple(periods["position_m"][index]), tuple(periods["force_m"][index])
-    source = f"machine {preset['machine']['name']}" if position or force else "none: the machine file gives none"
-    return PeriodicFeatures(position, force, listed.taps, listed.stride, listed.rate_hz), source
+    if isinstance(preset, dict):
+        names = list(preset["machine"]["axes"])
+        index = axis if isinstance(axis, int) else names.index(axis)
+        periods = motor_periods(preset)
+        position, force = tuple(periods["position_m"][index]), tuple(periods["force_m"][index])
+        if position or force:
+            source = f"machine {preset['machine']['name']}"
+            return PeriodicFeatures(position, force, listed.taps, listed.stride, listed.rate_hz), source
+    found = estimate_periods(series, listed.rate_hz)
+    position = tuple(q for p in found.position_m for q in (p, p / 2))
+    return PeriodicFeatures(position, found.force_m, listed.taps, listed.stride, listed.rate_hz), found.describe()
 
 
 def _linear_regressors(w: np.ndarray, periodic: PeriodicFeatures | None) -> np.ndarray:

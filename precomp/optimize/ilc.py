@@ -45,14 +45,20 @@ METHODS = ("ann", "lti")
 # --------------------------------------------------------------------------- settings
 
 
+ANN_UPDATES = ("gauss_newton", "stage2")
+
+
 @dataclass(frozen=True)
 class AnnILCSettings:
-    """``[ilc]``: the model-based update's step (1: the whole mean residual) and its zero-phase low-pass (Hz)."""
+    """``[ilc]``: the model-based update's form (``update``), its step, the zero-phase low-pass (Hz) of the mean
+    residual, how many trials it averages, and the Gauss-Newton step's input weight (relative to λ_max)."""
 
+    update: str
     step: float
     lowpass_hz: float
     lowpass_order: int
     memory: int
+    weight_input: float
 
 
 @dataclass(frozen=True)
@@ -99,10 +105,12 @@ class RefineSettings:
         for name, t in (("ilc", self.ilc), ("lti", self.lti)):
             if not t.step > 0 or not t.lowpass_hz >= 0 or t.lowpass_order < 1:
                 raise PrecompError(f"refine.toml [{name}]: need step > 0, lowpass_hz >= 0 and lowpass_order >= 1")
+        if self.ilc.update not in ANN_UPDATES:
+            raise PrecompError(f"refine.toml [ilc]: update is one of {', '.join(ANN_UPDATES)}, got {self.ilc.update!r}")
         if self.ilc.memory < 0:
             raise PrecompError(f"refine.toml [ilc]: memory must be >= 0 (0: every trial), got {self.ilc.memory}")
-        if not self.lti.weight_input >= 0:
-            raise PrecompError(f"refine.toml [lti]: weight_input must be >= 0, got {self.lti.weight_input}")
+        if not (self.lti.weight_input >= 0 and self.ilc.weight_input >= 0):
+            raise PrecompError("refine.toml: [ilc] and [lti] weight_input must be >= 0")
         if self.trials.max_backtracks < 0 or self.floor.seeds < 2 or self.floor.first_seed < 0:
             raise PrecompError("refine.toml: need [trials] max_backtracks >= 0, [floor] seeds >= 2, first_seed >= 0")
 
@@ -311,11 +319,13 @@ class AnnILC:
         self.optimizer = full_horizon(base, start.target.shape[0])
 
     def bias(self, references: Sequence[np.ndarray], measured: Sequence[np.ndarray]) -> np.ndarray:
-        """b = step · lowpass(ē) (N, 2), m."""
+        """b = lowpass(ē) (N, 2), m, times ``[ilc] step`` for the stage-2 update (the Gauss-Newton one scales its
+        step on r instead)."""
         cfg = self.settings.ilc
         m = len(references) if cfg.memory <= 0 else cfg.memory
         e = mean_residual(references[-m:], measured[-m:], self.models)
-        return cfg.step * lowpass(e, self.problem.rate_hz, cfg.lowpass_hz, cfg.lowpass_order)
+        scale = cfg.step if cfg.update == "stage2" else 1.0
+        return scale * lowpass(e, self.problem.rate_hz, cfg.lowpass_hz, cfg.lowpass_order)
 
     def update(
         self,
@@ -327,6 +337,20 @@ class AnnILC:
         b = self.bias(references, measured)
         corrected = tuple(CorrectedModel(m, b[:, a]) for a, m in enumerate(self.models))
         r_k = np.asarray(references[-1], dtype=float)
+        if self.settings.ilc.update == "stage2":
+            r_new, note = self._stage2(corrected, r_k, progress)
+        else:
+            r_new, note = self._gauss_newton(corrected, r_k), ""
+        rejects = _limits_and_tolerance(self.problem, lambda r: predict(corrected, r), predict(corrected, r_k))
+        r, alpha, why = backtrack(r_k, r_new, rejects, self.settings.trials.max_backtracks)
+        if note:  # stage 2 kept its warm start: no step
+            alpha = 0.0
+        return Update(r, alpha, predict(corrected, r), "; ".join(n for n in (note, why) if n))
+
+    def _stage2(
+        self, corrected: Sequence[CorrectedModel], r_k: np.ndarray, progress: Callable[[str], None] | None
+    ) -> tuple[np.ndarray, str]:
+        """Stage 2 solved again through the corrected models, warm-started at r_k: (r, note)."""
         start = Stage2Start(self.start.target, r_k, self.start.alpha)
 
         def on_iter(iterations: int, done: int, total: int) -> None:
@@ -334,12 +358,34 @@ class AnnILC:
                 progress(f"ILC stage 2: iteration {iterations}")
 
         s2 = solve_stage2(self.problem, corrected, start, self.optimizer, progress=on_iter)
-        note = "" if s2.improved else f"stage 2: {s2.message}"
-        rejects = _limits_and_tolerance(self.problem, lambda r: predict(corrected, r), predict(corrected, r_k))
-        r, alpha, why = backtrack(r_k, s2.r, rejects, self.settings.trials.max_backtracks)
-        if not s2.improved:
-            alpha = 0.0
-        return Update(r, alpha, predict(corrected, r), "; ".join(n for n in (note, why) if n))
+        return (s2.r, "") if s2.improved else (r_k.copy(), f"stage 2: {s2.message}")
+
+    def _gauss_newton(self, corrected: Sequence[CorrectedModel], r_k: np.ndarray) -> np.ndarray:
+        """r_k + step · (JᵀJ + w λ_max I)⁻¹ Jᵀ e per axis: e the contour error of the corrected models' output at
+        r_k (each sample to its nearest contour point), J the ANN's Jacobian at r_k."""
+        cfg = self.settings.ilc
+        e = contour_error(predict(corrected, r_k), self.problem.contour)
+        dr = np.column_stack(
+            [gauss_newton_step(dense_jacobian(m, r_k[:, a]), e[:, a], cfg.weight_input) for a, m in enumerate(corrected)]
+        )
+        return r_k + cfg.step * dr
+
+
+def dense_jacobian(model: Any, r: np.ndarray) -> np.ndarray:
+    """d predict / d r (N × N) of a sequence model at r (N,), whether its ``jacobian`` has a band form or not."""
+    if "dense" in _parameters(model.jacobian):
+        return np.asarray(model.jacobian(r, dense=True), dtype=float)
+    return np.asarray(model.jacobian(r), dtype=float)
+
+
+def gauss_newton_step(J: np.ndarray, e: np.ndarray, weight: float) -> np.ndarray:
+    """(JᵀJ + w λ_max I)⁻¹ Jᵀ e: the regularised least-squares change of the input that moves the output by e
+    (J N × N, e (N,)); ``weight`` w is relative to λ_max, the largest eigenvalue of JᵀJ."""
+    import scipy.linalg
+
+    JtJ = J.T @ J
+    lam = float(np.linalg.norm(J, 2)) ** 2
+    return np.asarray(scipy.linalg.solve(JtJ + weight * lam * np.eye(J.shape[1]), J.T @ e, assume_a="pos"))
 
 
 # --------------------------------------------------------------------------- lifted LTI ILC

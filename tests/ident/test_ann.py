@@ -197,8 +197,9 @@ def test_the_periodic_features_take_the_periods_of_the_runs_machine(runs: list[R
     other = ann.AxisModel(epochs=1, seed=0, normalisation="linear", **SMALL).fit(gantry[:3], "x")
     assert (other.periodic.position_m, other.periodic.force_m) == ((0.005, 0.0025), (0.03,))
     bare = [Run(r.reference, r.measured, r.limiter, {"name": r.meta["name"]}) for r in runs]
-    none = ann.AxisModel(epochs=1, seed=0, normalisation="linear", **SMALL).fit(bare[:3], "x")
-    assert none.periodic.count(none.history) == 0 and none.meta["periodic_from"].startswith("none")
+    found = ann.AxisModel(epochs=1, seed=0, normalisation="linear", **SMALL).fit(bare, "x")
+    assert found.meta["periodic_from"].startswith("estimated from the data")  # no machine file: the periodogram
+    assert found.periodic.position_m == pytest.approx((0.004, 0.002), rel=0.01)  # the stand-in's 4 mm cogging
     given = ann.AxisModel(epochs=1, seed=0, normalisation="linear", periodic_position_m=[0.01], **SMALL)
     assert given.fit(gantry[:3], "x").periodic.position_m == (0.01,)  # periods given are kept
 
