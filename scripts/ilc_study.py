@@ -65,10 +65,27 @@ def _stats(outputs: np.ndarray, contour) -> dict:  # noqa: ANN001
     return {"systematic": _um(l1_l2_linf(mean, contour)), "per_run_mean": avg(each), "floor": avg(fl)}
 
 
+def _loop(args, problem, machine, models, r0, settings, optimizer, method, name) -> int:  # noqa: ANN001
+    """precomp refine's loop (precomp.workflows.refine.refine, seed 0), the first try taken from the cache."""
+    from types import SimpleNamespace
+
+    from precomp.workflows import refine as wf
+
+    first = SimpleNamespace(reference=Trajectory(r0, rate_hz=problem.rate_hz), message="ok")
+    wf.optimize_contour = lambda *a, **k: first  # the first try is deterministic: optimize_contour's, cached
+    res = wf.refine(problem, machine, models, args.trials, method, 0, settings, optimizer, part=name)
+    out = res.to_json()
+    out["details"] = [{k: t[k] for k in ("trial", "alpha", "note", "update_s", "predicted_next")} for t in res.details()["trials"]]
+    print(json.dumps({"part": name, "a_max": args.amax, "method": method, "update": args.update,
+                      "ilc": settings.ilc.__dict__ if method == "ann" else settings.lti.__dict__, **out}))  # fmt: skip
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Parse, run the study, print JSON."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=["transfer"])
+    p.add_argument("what", choices=["transfer", "loop"])
+    p.add_argument("--trials", type=int, default=3, help="loop: trials (as precomp refine --trials)")
     p.add_argument("part")
     p.add_argument("--amax", type=float, required=True)
     p.add_argument("--seeds", type=int, default=10)
@@ -108,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     start = stage2_start(problem, models, optimizer, r0.shape[0])
     ilc = updater(method, problem, models, start, settings, optimizer)
 
+    if args.what == "loop":
+        return _loop(args, problem, machine, models, r0, settings, optimizer, method, part.name)
     seeds = list(range(1000, 1000 + args.seeds))
     outs = _runs(machine, r0, rate, seeds)
     rounds = [{"round": 0, **_stats(outs, contour), "ann_predicted": _um(l1_l2_linf(predict(models.sequence_models, r0), contour))}]
