@@ -11,6 +11,7 @@ import argparse
 from precomp.cli import _common as check
 from precomp.cli._common import print_json, resolve_part
 from precomp.errors import PrecompError
+from precomp.ident.io import check_models_machine
 from precomp.workflows.sweep import parse_amax, parse_factors, plot_sweep, sweep, sweep_config
 
 
@@ -67,6 +68,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     check.output_dir(args.out, "-o")
     if args.models is not None and not Path(args.models).is_dir():
         raise PrecompError(f"--models: {args.models}: no such model folder")
+    check_models_machine(args.models, args.machine or sweep_config().sweep.preset)  # before any cell runs
     amax = parse_amax(args.amax if args.amax is not None else sweep_config().sweep.amax)
     factors = parse_factors(args.baseline_factors) if args.baseline_factors is not None else None
     parts = [resolve_part(name) for name in args.parts]

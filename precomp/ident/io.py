@@ -90,6 +90,17 @@ def check_machine(meta: dict[str, Any], machine_or_preset: Any) -> None:
         )
 
 
+def check_models_machine(models_dir: str | Path | None, machine_or_preset: Any) -> None:
+    """Refuse, in one line, a model folder (default: the shipped models) made for another machine than
+    ``machine_or_preset``, from its ``metadata.json`` alone: no weights are read (a check before long work)."""
+    folder = Path(models_dir) if models_dir is not None else default_models_dir()
+    meta = read_metadata(folder / "metadata.json")
+    try:
+        check_machine(meta, machine_or_preset)
+    except PrecompError as exc:
+        raise PrecompError(f"{folder}: {exc}", option="machine") from None
+
+
 def machine_of_runs(runs: Sequence[Run]) -> dict[str, Any]:
     """``{"machine": name, "preset_hash": hash, "machine_file": dict or None}`` shared by all runs (None for runs
     without them); ``machine_file`` is the machine file the runs carry (``meta["preset"]``) when its hash agrees.

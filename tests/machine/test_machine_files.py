@@ -184,3 +184,9 @@ def test_baseline_checks_the_named_machines_workspace(tmp_path: Path, capsys) ->
     capsys.readouterr()
     line = one_error_line(capsys, [*args, "-o", tmp_path / "b.csv"])
     assert "workspace" in line or "outside" in line
+
+
+def test_sweep_refuses_another_machines_models_before_any_cell(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "sweep"
+    line = one_error_line(capsys, ["sweep", "letter_r", "--amax", "1", "-o", out, "--machine", "xy_heavy_gantry"])
+    assert line.startswith("precomp: error: --machine: ") and "xy_linear_motor" in line and not out.exists()
