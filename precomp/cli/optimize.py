@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import time
 from pathlib import Path
 
 from precomp.cli import _common as check
@@ -62,17 +64,24 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="also solve stage 2's output-only QP, a lower bound of its objective (a diagnostic, in --json)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.add_argument("--verbose", action="store_true", help="also print where the time went (in --json: timing_s)")
     p.set_defaults(func=cmd_optimize)
 
 
 def cmd_optimize(args: argparse.Namespace) -> int:
     """Optimize, write, print; exit 1 when only a best-found (flagged) trajectory could be made."""
+    clock = _Clock()
     source = resolve_part(args.part)
     _check_options(args, source)
+    import casadi  # noqa: F401 - imported here to time it: stage 1 needs it (torch comes with the models)
+
+    clock.lap("import_s")
     machine, models = ModelBundle.load_with_machine(args.models, args.machine)
     if args.run and not machine.can_run:
         raise PrecompError(f"--run: {machine.name} is an external machine; write -o FILE.pvt.csv and play it there")
+    clock.lap("models_s")
     part = load_part(source, origin_m=args.origin, limits=machine.limits)
+    clock.lap("part_s")
     progress = None if args.quiet else _Progress()
     result = optimize_job(
         part,
@@ -90,15 +99,22 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     )
     if progress is not None:
         progress.close()
+    clock.lap("optimize_s")
+    clock.laps["optimize_s"] -= result.run_s
+    clock.laps["run_s"] = result.run_s
     written = [write_job(result, args.output, machine, part)] if args.output else []
+    clock.lap("write_s")
     if args.plot:
         from precomp.plots import plot_optimization  # matplotlib: only when asked
 
         plot_optimization(result.optimized, part, args.plot, tol_um=result.tol_m * 1e6)
+    timing = clock.report(result)
     if args.json:
-        print_json(result.to_json())
+        print_json({**result.to_json(), "timing_s": timing})
     else:
         _print_table(result, written)
+        if args.verbose:
+            print("time: " + ", ".join(f"{k[:-2]} {v:.2f} s" for k, v in timing.items() if k.endswith("_s")))
     if not result.success:
         print("precomp: warning: only a best-found trajectory (flagged in its metadata) was made", file=sys.stderr)
         return 1
@@ -119,6 +135,39 @@ def _check_options(args: argparse.Namespace, source: object) -> None:
     check.output_file(args.plot, "--plot", PLOT_SUFFIXES, inputs=[source, args.output])
     if args.models is not None and not Path(args.models).is_dir():
         raise PrecompError(f"--models: {args.models}: no such model folder")
+
+
+class _Clock:
+    """Wall-clock seconds per phase of the command, from the process's start (``import_s`` includes Python's own
+    start-up and precomp's imports)."""
+
+    def __init__(self) -> None:
+        self.laps: dict[str, float] = {}
+        self.last = time.perf_counter()
+        self.laps["startup_s"] = _process_age_s()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.laps[name] = now - self.last
+        self.last = now
+
+    def report(self, result: object) -> dict[str, float]:
+        """The phases (s), stage 1 and 2 summed over contours, their iterations, and the total."""
+        contours = getattr(result, "contours", [])
+        summed = {}
+        for key in ("stage1_build_s", "stage1_solve_s", "stage2_s", "stage1_iterations", "stage2_iterations"):
+            summed[key] = float(sum(c.phases.get(key, 0.0) for c in contours))
+        return {**self.laps, **summed, "total_s": float(sum(self.laps.values()))}
+
+
+def _process_age_s() -> float:
+    """Seconds since this process started (Linux: /proc), 0 where that cannot be read."""
+    try:
+        start_ticks = float(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+        return max(0.0, uptime - start_ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return 0.0
 
 
 class _Progress:

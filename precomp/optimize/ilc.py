@@ -361,14 +361,15 @@ class AnnILC:
         return (s2.r, "") if s2.improved else (r_k.copy(), f"stage 2: {s2.message}")
 
     def _gauss_newton(self, corrected: Sequence[CorrectedModel], r_k: np.ndarray) -> np.ndarray:
-        """r_k + step · (JᵀJ + w λ_max I)⁻¹ Jᵀ e per axis: e the contour error of the corrected models' output at
-        r_k (each sample to its nearest contour point), J the ANN's Jacobian at r_k."""
+        """r_k + step · Q[(JᵀJ + w λ_max I)⁻¹ Jᵀ e] per axis: e the contour error of the corrected models' output
+        at r_k (each sample to its nearest contour point), J the ANN's Jacobian at r_k, Q the zero-phase low-pass
+        of ``[ilc] lowpass_hz`` (the robustness filter: the models do not predict the machine above it)."""
         cfg = self.settings.ilc
         e = contour_error(predict(corrected, r_k), self.problem.contour)
         dr = np.column_stack(
             [gauss_newton_step(dense_jacobian(m, r_k[:, a]), e[:, a], cfg.weight_input) for a, m in enumerate(corrected)]
         )
-        return r_k + cfg.step * dr
+        return r_k + cfg.step * lowpass(dr, self.problem.rate_hz, cfg.lowpass_hz, cfg.lowpass_order)
 
 
 def dense_jacobian(model: Any, r: np.ndarray) -> np.ndarray:

@@ -34,8 +34,9 @@ Progress = Callable[[str], None]
 class ContourResult:
     """One contour's optimized reference with its predicted (and, if run, measured) metrics.
 
-    ``best_found`` is True when the result is not a full success (stage 1 or 2 did not meet the
-    tolerance, or stage 2 fell back to stage 1's input): it is the best trajectory found and is
+    ``phases``: where the time went (stage 1's build and IPOPT solve, s, and iterations; stage 2's seconds,
+    iterations and windows). ``best_found`` is True when the result is not a full success (stage 1 or 2 did not
+    meet the tolerance, or stage 2 fell back to stage 1's input): it is the best trajectory found and is
     flagged as such in files and JSON. ``improvement_pct`` compares measured with the same-time
     baseline: 100 · (baseline − optimized) / baseline per norm.
     """
@@ -48,6 +49,7 @@ class ContourResult:
     best_found: bool = False
     message: str = ""
     lower_bound_m2: float = math.nan
+    phases: dict[str, float] = field(default_factory=dict)
     measured: ContourMetrics | None = None
     baseline: ContourMetrics | None = None
     runs: dict[str, Any] = field(default_factory=dict)
@@ -87,6 +89,7 @@ class ContourResult:
             "improvement_pct": self.improvement_pct,
             "best_found": self.best_found,
             "message": self.message,
+            "phases": self.phases,
             **({} if math.isnan(self.lower_bound_m2) else {"lower_bound_m2": self.lower_bound_m2}),
         }
 
@@ -211,6 +214,14 @@ def optimize_contour(
         reference=ref,
         predicted=predicted,
         solve_s={"stage1": t1 - t0, "stage2": t2 - t1},
+        phases={
+            "stage1_build_s": max(0.0, t1 - t0 - s1.solve_s),  # the initial guess and the NLP's construction
+            "stage1_solve_s": s1.solve_s,
+            "stage1_iterations": s1.iterations,
+            "stage2_s": t2 - t1,
+            "stage2_iterations": s2.iterations,
+            "stage2_windows": s2.windows,
+        },
         tol_m=tol_m,
         best_found=best_found,
         message=message,

@@ -15,6 +15,7 @@ log of the whole program (``.mcap``, with the part's SVG attached and the segmen
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -53,6 +54,7 @@ class JobResult:
     baseline: ContourMetrics | None = None
     baseline_program: Program | None = None
     runs: dict[str, Run] = field(default_factory=dict)
+    run_s: float = 0.0  # wall time of running the program and the baseline job (``run``), s
 
     @property
     def contours(self) -> list:
@@ -223,8 +225,10 @@ def run_job(
     rate = job.program.rate_hz
     plain = [baseline(c, r.time_s, rate) for c, r in zip(contours, job.contours, strict=True)]
     base_program = _assemble(plain, machine, problem, job.program.contours, cfg, check=False)
+    t0 = time.perf_counter()
     opt = machine.run(job.program.trajectory, seed=seed)
     base = machine.run(base_program.trajectory, seed=seed)
+    job.run_s = time.perf_counter() - t0
     measured, baselines = [], []
     for contour, result, seg, bseg in zip(
         contours, job.contours, job.program.contour_segments, base_program.contour_segments, strict=True

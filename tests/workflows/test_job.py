@@ -134,9 +134,17 @@ def test_the_cli_writes_one_program_and_reports_the_job(fake_optimizer, tmp_path
     assert math.isfinite(report["job"]["improvement_pct"]["l2"])  # the stand-in is no better than the baseline
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ring.png", "ring.pvt.csv", "ring.svg"]  # one program file
     assert read_program(out).contours == [0, 1, 2]
-    assert main(["optimize", str(part), "--amax", "1", "--quiet", "--order", "nearest", "--contour", "2"]) == 0
+    timing = report["timing_s"]  # where the time went, each phase measured, summing to the total
+    phases = ("startup_s", "import_s", "models_s", "part_s", "optimize_s", "run_s", "write_s")
+    assert all(timing[k] >= 0 for k in phases) and timing["run_s"] > 0
+    assert timing["total_s"] == pytest.approx(sum(timing[k] for k in phases))
+    assert (
+        main(["optimize", str(part), "--amax", "1", "--quiet", "--order", "nearest", "--contour", "2", "--verbose"])
+        == 0
+    )
     table = capsys.readouterr().out
     assert "ring.svg#2: time" in table and "job: 1 contour(s) in nearest order (2)" in table
+    assert "time: startup " in table and " models " in table
 
 
 def test_the_real_optimizer_on_two_small_squares(tmp_path, stage):
@@ -148,5 +156,9 @@ def test_the_real_optimizer_on_two_small_squares(tmp_path, stage):
     for result, seg in zip(job.contours, job.program.contour_segments, strict=True):
         assert np.array_equal(job.program.trajectory.r[seg.start : seg.stop], result.reference.r)
         assert result.measured is not None and result.baseline is not None
+        phases = result.phases  # where each contour's time went
+        assert phases["stage1_iterations"] > 0 and 0 < phases["stage1_solve_s"] <= result.solve_s["stage1"]
+        assert 0 < phases["stage2_iterations"] <= (4 + 1) * phases["stage2_windows"]  # IPOPT counts iteration 0
     assert job.improvement_pct is not None and job.time_s > sum(c.time_s for c in job.contours)
+    assert job.run_s > 0
     assert Path(write_job(job, tmp_path / "squares.csv", stage, part)).is_file()
