@@ -113,7 +113,8 @@ def main(argv: list[str] | None = None) -> int:
                             ("smooth_weight", args.smooth), ("max_iter", args.max_iter)) if v is not None}  # fmt: skip
     optimizer = default_settings().with_stage2(**s2) if s2 else default_settings()
     settings: RefineSettings = refine_settings()
-    extra = {k: float(v) if k != "update" else v for k, v in (kv.split("=", 1) for kv in args.ilc)}
+    kinds = {"update": str, "memory": int, "lowpass_order": int}
+    extra = {k: kinds.get(k, float)(v) for k, v in (kv.split("=", 1) for kv in args.ilc)}
     table = "lti" if args.update == "lti" else "ilc"
     changes = {**extra, **({"lowpass_hz": args.lowpass} if args.lowpass is not None else {}),
                **({"step": args.step} if args.step is not None else {})}  # fmt: skip
