@@ -75,6 +75,10 @@ def _loop(args, problem, machine, models, r0, settings, optimizer, method, name)
     wf.optimize_contour = lambda *a, **k: first  # the first try is deterministic: optimize_contour's, cached
     res = wf.refine(problem, machine, models, args.trials, method, 0, settings, optimizer, part=name)
     out = res.to_json()
+    # the final reference on 10 more seeds: its mean single-run error and the systematic part (the final run's own
+    # seed is one draw of these)
+    outs = _runs(machine, res.final_reference.r, problem.rate_hz, list(range(5000, 5000 + args.seeds)))
+    out["final_on_seeds"] = _stats(outs, problem.contour)
     out["details"] = [{k: t[k] for k in ("trial", "alpha", "note", "update_s", "predicted_next")} for t in res.details()["trials"]]
     print(json.dumps({"part": name, "a_max": args.amax, "method": method, "update": args.update,
                       "ilc": settings.ilc.__dict__ if method == "ann" else settings.lti.__dict__, **out}))  # fmt: skip
@@ -100,7 +104,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ilc", action="append", default=[], metavar="KEY=VALUE", help="other [ilc] keys")
     p.add_argument("--cache", default="/tmp/precomp_ilc_study")
     p.add_argument("--save", metavar="FILE.npz", help="write the references and mean outputs of every round")
+    p.add_argument("--gn-target", choices=["contour", "time_law"], default="contour")
     args = p.parse_args(argv)
+    import precomp.optimize.ilc as _ilc
+
+    _ilc._GN_TARGET = args.gn_target
 
     machine, models = ModelBundle.load_with_machine(None, None)
     part = load_part(resolve_part(args.part), limits=machine.limits)

@@ -4,8 +4,8 @@ Where the machine file says nothing of its motors, the periods of the ANN's peri
 (:class:`precomp.ident.ann.PeriodicFeatures`) come from the data: the linear part's residual (the measured position
 minus a least-squares FIR prediction from the reference) is searched, period by period over a log-spaced grid, for
 the share of its variance that a sinusoid of the position explains (cogging: ``sin, cos(2π r / λ)``) or one in
-proportion to the acceleration (force ripple: ``a · sin, a · cos(2π r / λ)``): a least-squares periodogram of the
-residual against position, as Lomb and Scargle's, with the acceleration as weight for the ripple. A period is kept
+proportion to the acceleration (force ripple: ``a · sin, a · cos(2π r / λ)``): SciPy's generalised Lomb-Scargle
+periodogram of the residual against position, with the acceleration as weight for the ripple. A period is kept
 where it is a line: far above its neighbours in period and above the grid's median. All lengths in m.
 """
 
@@ -108,21 +108,21 @@ def _residual(
     return r, y - x @ coef, a
 
 
-def _share(r: np.ndarray, e: np.ndarray, weight: np.ndarray | None, lam: float, total: float) -> float:
-    """The share of ``e``'s variance (``total`` = e·e) that ``weight · (s sin + c cos)(2π r / λ)`` explains."""
-    ph = (2 * np.pi / lam) * r
-    g = 1.0 if weight is None else weight
-    basis = np.column_stack([g * np.sin(ph), g * np.cos(ph)])
-    gram, rhs = basis.T @ basis, basis.T @ e
-    if total == 0.0 or np.linalg.cond(gram) > 1e12:
-        return 0.0
-    return float(rhs @ np.linalg.solve(gram, rhs)) / total
-
-
 def _shares(r: np.ndarray, e: np.ndarray, weight: np.ndarray | None, grid: np.ndarray) -> np.ndarray:
-    """:func:`_share` at every period of ``grid``."""
-    total = float(e @ e)
-    return np.array([_share(r, e, weight, lam, total) for lam in grid])
+    """For each period λ of ``grid``: the share of ``e``'s variance that ``weight · (s sin + c cos)(2π r / λ)``
+    explains (least squares in s, c; ``weight`` 1 when None). SciPy's generalised Lomb-Scargle periodogram, which
+    fits ``y ≈ s sin + c cos`` with per-sample weights: ``e / weight`` with weights ``weight²`` is the same fit."""
+    from scipy.signal import lombscargle
+
+    if r.size == 0 or grid.size == 0 or not np.any(e):
+        return np.zeros(grid.size)
+    if weight is None:
+        y, w = e, None
+    else:
+        usable = np.abs(weight) > 1e-12
+        y = np.where(usable, e / np.where(usable, weight, 1.0), 0.0)
+        w = np.where(usable, weight**2, 0.0)
+    return np.asarray(lombscargle(r, y, 2 * np.pi / grid, normalize=True, weights=w), dtype=float)
 
 
 def _lines(grid: np.ndarray, share: np.ndarray, median: float, prominence: float, above: float, most: int) -> list:
@@ -140,9 +140,7 @@ def _lines(grid: np.ndarray, share: np.ndarray, median: float, prominence: float
 
 def _refined(r: np.ndarray, e: np.ndarray, weight: np.ndarray | None, grid: np.ndarray, i: int) -> tuple[float, float]:
     """The period between grid points ``i - 1`` and ``i + 1`` whose share is largest (41 points), and that share."""
-    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
-    fine = np.geomspace(lo, hi, 41)
-    total = float(e @ e)
-    shares = [_share(r, e, weight, lam, total) for lam in fine]
+    fine = np.geomspace(grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)], 41)
+    shares = _shares(r, e, weight, fine)
     k = int(np.argmax(shares))
     return float(fine[k]), float(shares[k])

@@ -46,6 +46,7 @@ METHODS = ("ann", "lti")
 
 
 ANN_UPDATES = ("gauss_newton", "stage2")
+_GN_TARGET = "contour"
 
 
 @dataclass(frozen=True)
@@ -365,7 +366,8 @@ class AnnILC:
         at r_k (each sample to its nearest contour point), J the ANN's Jacobian at r_k, Q the zero-phase low-pass
         of ``[ilc] lowpass_hz`` (the robustness filter: the models do not predict the machine above it)."""
         cfg = self.settings.ilc
-        e = contour_error(predict(corrected, r_k), self.problem.contour)
+        y = predict(corrected, r_k)
+        e = contour_error(y, self.problem.contour) if _GN_TARGET == "contour" else self.start.target - y
         dr = np.column_stack(
             [gauss_newton_step(dense_jacobian(m, r_k[:, a]), e[:, a], cfg.weight_input) for a, m in enumerate(corrected)]
         )
