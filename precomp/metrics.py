@@ -54,6 +54,19 @@ class ContourMetrics:
             "linf_um": self.linf_m * 1e6,
         }
 
+    def norms_um(self) -> dict[str, float]:
+        """``{"l1_um", "l2_um", "linf_um"}``: the norms in µm, as the reports give them."""
+        return {"l1_um": self.l1_m * 1e6, "l2_um": self.l2_m * 1e6, "linf_um": self.linf_m * 1e6}
+
+    def improvement_pct(self, baseline: ContourMetrics) -> dict[str, float]:
+        """``{"l1", "l2", "linf"}``: 100 · (baseline − self) / baseline per norm, % (the paper's improvement)."""
+        pairs = {
+            "l1": (self.l1_m, baseline.l1_m),
+            "l2": (self.l2_m, baseline.l2_m),
+            "linf": (self.linf_m, baseline.linf_m),
+        }
+        return {k: 100.0 * (b - m) / b for k, (m, b) in pairs.items()}
+
 
 @dataclass(frozen=True)
 class Closest:

@@ -64,21 +64,13 @@ class ContourResult:
         """% improvement of measured over the same-time baseline in L1, L2, L∞ (None without ``run``)."""
         if self.measured is None or self.baseline is None:
             return None
-        pairs = {
-            "l1": (self.measured.l1_m, self.baseline.l1_m),
-            "l2": (self.measured.l2_m, self.baseline.l2_m),
-            "linf": (self.measured.linf_m, self.baseline.linf_m),
-        }
-        return {k: 100.0 * (b - m) / b for k, (m, b) in pairs.items()}
+        return self.measured.improvement_pct(self.baseline)
 
     def to_json(self) -> dict[str, Any]:
         """The issue's JSON shape for one contour (µm, s, %)."""
 
         def um(m: ContourMetrics | None) -> dict[str, float] | None:
-            if m is None:
-                return None
-            d = m.to_um_dict()
-            return {k: d[k] for k in ("l1_um", "l2_um", "linf_um")}
+            return None if m is None else m.norms_um()
 
         return {
             "contour": self.contour,

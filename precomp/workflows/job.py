@@ -81,7 +81,7 @@ class JobResult:
         """% improvement of the job's measured norms over the baseline job's (None without ``run``)."""
         if self.measured is None or self.baseline is None:
             return None
-        return _improvement(self.measured, self.baseline)
+        return self.measured.improvement_pct(self.baseline)
 
     def job_json(self) -> dict[str, Any]:
         """``{"time_s", "contours", "order", "predicted", "measured", "baseline", "improvement_pct", "moves_s",
@@ -104,14 +104,7 @@ class JobResult:
 
 
 def _um(m: ContourMetrics | None) -> dict[str, float] | None:
-    if m is None:
-        return None
-    return {"l1_um": m.l1_m * 1e6, "l2_um": m.l2_m * 1e6, "linf_um": m.linf_m * 1e6}
-
-
-def _improvement(measured: ContourMetrics, base: ContourMetrics) -> dict[str, float]:
-    pairs = {"l1": (measured.l1_m, base.l1_m), "l2": (measured.l2_m, base.l2_m), "linf": (measured.linf_m, base.linf_m)}
-    return {k: 100.0 * (b - m) / b for k, (m, b) in pairs.items()}
+    return None if m is None else m.norms_um()
 
 
 # --------------------------------------------------------------------------- the job
