@@ -21,6 +21,7 @@ from precomp.machine.presets import (
     TEMPLATE,
     check_preset,
     load_preset,
+    motor_periods,
     preset_hash,
     preset_jerk,
     preset_limits,
@@ -184,6 +185,14 @@ def cmd_machine_show(args: argparse.Namespace) -> int:
         )
     for key, values in info["motor"].items():
         print(f"motor     {key}: " + ", ".join(f"{v * 1e3:g} mm" for v in values))
+    periods = info["periodic_features_m"]
+    for i, axis in enumerate(info["axes"]):
+        position = ", ".join(f"{p * 1e3:g} mm" for p in periods["position_m"][i]) or "none"
+        ripple = ", ".join(f"{p * 1e3:g} mm" for p in periods["force_m"][i]) or "none"
+        if position == ripple == "none":
+            print(f"  {axis}: the models' periodic features: estimated from the data (the file gives no motor periods)")
+        else:
+            print(f"  {axis}: the models' periodic features: position {position}, force ripple {ripple}")
     if info["simulated"]:
         on = [k for k, v in info["simulated"].items() if v]
         off = [k for k, v in info["simulated"].items() if not v]
@@ -224,5 +233,7 @@ def machine_summary(preset: dict, where: Path) -> dict:
         "limits": per_axis,
         "motor": motor,
         "simulated": effects,
+        # the periods train gives the ANN's periodic features (none: estimated from the data)
+        "periodic_features_m": motor_periods(preset),
         "can_run": head["kind"] != "external",
     }
