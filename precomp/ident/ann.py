@@ -671,12 +671,12 @@ class AxisModel:
         final = self.lr_final_ratio
 
         def lr_factor(step: int) -> float:
-            if step < warmup:
-                return (step + 1) / warmup
-            p = (step - warmup) / max(1, total - warmup)
-            if self.max_time_s > 0:  # a time budget: decay by the time spent too (then timing-dependent)
-                p = max(p, (time.perf_counter() - t0) / self.max_time_s)
-            p = min(1.0, p)
+            # a time budget: warm up and decay by the share of the time spent too (then timing-dependent), so
+            # that a budget with many allowed epochs (precomp learn) still warms up and decays within it
+            p_time = (time.perf_counter() - t0) / self.max_time_s if self.max_time_s > 0 else 0.0
+            if step < warmup and p_time < self.warmup_fraction:
+                return max((step + 1) / warmup, p_time / self.warmup_fraction)
+            p = min(1.0, max((step - warmup) / max(1, total - warmup), p_time))
             return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * p))
 
         draw_weights = None

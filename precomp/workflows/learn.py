@@ -25,6 +25,9 @@ from precomp.ident.validate import geometry_baselines, validation_split
 from precomp.machine import Machine
 from precomp.workflows.collect import MANIFEST, collect
 
+#: epochs ``learn`` allows: so many that the wall-clock budget ends the training (ann.toml's 12 epochs of 5 h of
+#: data took 21 min per axis for the shipped models; an hour of data gets more epochs in the same time)
+BUDGET_EPOCHS = 1000
 #: ``progress(message)``: one line on what learn is doing now
 Progress = Callable[[str], None]
 
@@ -98,18 +101,20 @@ def learn(
 def _train_within(runs: list, axes: list[str], budget_s: float, workers: int, seed: int, bars: bool) -> dict:
     """The axes' models, trained within ``budget_s`` of wall-clock time in all.
 
+    The budget, not a number of epochs, ends the training (``BUDGET_EPOCHS`` is only a bound; early stopping
+    still applies), and the learning rate decays over the time share (``ann.toml max_time_s``'s rule).
     In parallel (``workers`` ≥ 2 and several axes) each axis gets the whole budget for its epochs. One after the
     other, each axis gets an equal share of what is left, less the setup time (windows, statistics) the axis
     before it took beyond its share, so that the total keeps to the budget.
     """
     if workers > 1 and len(axes) > 1:
-        return train_models(runs, axes, bars, workers, seed=seed, max_time_s=budget_s)
+        return train_models(runs, axes, bars, workers, seed=seed, max_time_s=budget_s, epochs=BUDGET_EPOCHS)
     models: dict = {}
     left, setup = budget_s, 0.0
     for i, axis in enumerate(axes):
         share = max(1.0, left / (len(axes) - i) - setup)
         t0 = time.perf_counter()
-        models.update(train_models(runs, [axis], bars, 1, seed=seed, max_time_s=share))
+        models.update(train_models(runs, [axis], bars, 1, seed=seed, max_time_s=share, epochs=BUDGET_EPOCHS))
         took = time.perf_counter() - t0
         setup, left = max(0.0, took - share), left - took
     return models
