@@ -703,6 +703,10 @@ def _place(loops: list[np.ndarray], name: str, origin_m: tuple[float, float] | N
     shift = target - 0.5 * (lo + hi)
     if limits is None:
         return [p + shift for p in loops]
+    if tuple(limits.axes) != ("x", "y"):
+        raise PrecompError(
+            f"{name}: a part is traced by an XY machine; this machine's axes are {', '.join(limits.axes)}"
+        )
     ws = np.asarray(limits.position_m, dtype=float)[:2]
     size, room = hi - lo, ws[:, 1] - ws[:, 0]
     for k, axis in enumerate("xy"):

@@ -190,3 +190,8 @@ def test_sweep_refuses_another_machines_models_before_any_cell(tmp_path: Path, c
     out = tmp_path / "sweep"
     line = one_error_line(capsys, ["sweep", "letter_r", "--amax", "1", "-o", out, "--machine", "xy_heavy_gantry"])
     assert line.startswith("precomp: error: --machine: ") and "xy_linear_motor" in line and not out.exists()
+
+
+def test_a_part_on_a_one_axis_machine_is_one_line(tmp_path: Path, capsys) -> None:
+    argv = ["baseline", "letter_r.svg", "--time", "1", "-o", tmp_path / "b.csv", "--machine", "ball_screw_feed_drive"]
+    assert "an XY machine" in one_error_line(capsys, argv) and not (tmp_path / "b.csv").exists()
