@@ -5,11 +5,17 @@ the next trial tracks better. Both updates keep stage 2's fixed time grid: r and
 rate, and sample i of every trial is the same instant of the same time law, so a residual measured on one
 reference is "shifted to the current reference" by taking the same sample index.
 
-- **Model-based ILC** (:class:`AnnILC`, ``precomp refine --method ann``): stage 2 is solved again, warm-started at
-  the current reference, with each axis's model replaced by :class:`CorrectedModel`, γ(r) + b, where the bias
-  b = step · lowpass(ē) and ē is the mean of y_j − γ(r_j) over the trials so far (per axis, m). The correction is
-  constant in r, so the Jacobian stage 2 linearises with is the ANN's own: the network is the learning filter, and
-  stage 2's tolerance, bounds and smoothness penalty shape every update as they shaped the first try.
+- **Model-based ILC** (:class:`AnnILC`, ``precomp refine --method ann``): each axis's model is corrected by the
+  trials' residual, :class:`CorrectedModel` γ(r) + b, b = lowpass(ē), ē the mean of y_j − γ(r_j) over the latest
+  ``[ilc] memory`` trials (per axis, m); the correction is constant in r, so its Jacobian is the ANN's own. Then
+  (``[ilc] update``) either
+  - ``"gauss_newton"`` (the default): one regularised Gauss-Newton step on the reference through the ANNs'
+    Jacobian J at r_k, r_{k+1} = r_k + step · Q[(JᵀJ + w λ_max I)⁻¹ Jᵀ e] per axis, e the corrected models'
+    error at r_k (to stage 2's target Ξ̄, or to the nearest contour point: ``[ilc] target``), Q the zero-phase
+    low-pass; with ``memory`` 1 this is classic ILC on the latest trial's measured error with the ANN as its
+    learning filter; or
+  - ``"stage2"``: stage 2 solved again through the corrected models, warm-started at r_k (its tolerance band,
+    bounds and smoothness penalty shape the update as they shaped the first try).
 - **Lifted norm-optimal ILC** (:class:`LiftedILC`, ``--method lti``): r_{k+1} = r_k + step · (GᵀG + w I)⁻¹ Gᵀ e_k,
   G the lifted impulse response (2N × 2N, both axes coupled) of the LTI model and e_k trial k's measured contour
   error (each sample's nearest contour point minus the sample), low-passed.
@@ -46,7 +52,7 @@ METHODS = ("ann", "lti")
 
 
 ANN_UPDATES = ("gauss_newton", "stage2")
-_GN_TARGET = "contour"
+GN_TARGETS = ("time_law", "contour")
 
 
 @dataclass(frozen=True)
@@ -60,6 +66,7 @@ class AnnILCSettings:
     lowpass_order: int
     memory: int
     weight_input: float
+    target: str
 
 
 @dataclass(frozen=True)
@@ -108,6 +115,8 @@ class RefineSettings:
                 raise PrecompError(f"refine.toml [{name}]: need step > 0, lowpass_hz >= 0 and lowpass_order >= 1")
         if self.ilc.update not in ANN_UPDATES:
             raise PrecompError(f"refine.toml [ilc]: update is one of {', '.join(ANN_UPDATES)}, got {self.ilc.update!r}")
+        if self.ilc.target not in GN_TARGETS:
+            raise PrecompError(f"refine.toml [ilc]: target is one of {', '.join(GN_TARGETS)}, got {self.ilc.target!r}")
         if self.ilc.memory < 0:
             raise PrecompError(f"refine.toml [ilc]: memory must be >= 0 (0: every trial), got {self.ilc.memory}")
         if not (self.lti.weight_input >= 0 and self.ilc.weight_input >= 0):
@@ -362,14 +371,18 @@ class AnnILC:
         return (s2.r, "") if s2.improved else (r_k.copy(), f"stage 2: {s2.message}")
 
     def _gauss_newton(self, corrected: Sequence[CorrectedModel], r_k: np.ndarray) -> np.ndarray:
-        """r_k + step · Q[(JᵀJ + w λ_max I)⁻¹ Jᵀ e] per axis: e the contour error of the corrected models' output
-        at r_k (each sample to its nearest contour point), J the ANN's Jacobian at r_k, Q the zero-phase low-pass
-        of ``[ilc] lowpass_hz`` (the robustness filter: the models do not predict the machine above it)."""
+        """r_k + step · Q[(JᵀJ + w λ_max I)⁻¹ Jᵀ e] per axis: e the corrected models' error at r_k (``[ilc]
+        target``: to stage 2's target Ξ̄, "time_law", or each sample to its nearest contour point, "contour"), J the
+        ANN's Jacobian at r_k, Q the zero-phase low-pass of ``[ilc] lowpass_hz`` (the robustness filter: the models
+        do not predict the machine's response above it)."""
         cfg = self.settings.ilc
         y = predict(corrected, r_k)
-        e = contour_error(y, self.problem.contour) if _GN_TARGET == "contour" else self.start.target - y
+        e = contour_error(y, self.problem.contour) if cfg.target == "contour" else self.start.target - y
         dr = np.column_stack(
-            [gauss_newton_step(dense_jacobian(m, r_k[:, a]), e[:, a], cfg.weight_input) for a, m in enumerate(corrected)]
+            [
+                gauss_newton_step(dense_jacobian(m, r_k[:, a]), e[:, a], cfg.weight_input)
+                for a, m in enumerate(corrected)
+            ]
         )
         return r_k + cfg.step * lowpass(dr, self.problem.rate_hz, cfg.lowpass_hz, cfg.lowpass_order)
 

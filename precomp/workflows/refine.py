@@ -208,8 +208,12 @@ def updater(
     raise PrecompError(f"refine: the method is one of {', '.join(METHODS)}, got {method!r}", option="method")
 
 
-def _measure(machine: Any, ref: Trajectory, contour: Contour, seed: int) -> tuple[np.ndarray, ContourMetrics]:
-    assert_within_limits(ref, machine.limits)
+def _measure(
+    machine: Any, ref: Trajectory, contour: Contour, seed: int, checked: bool = True
+) -> tuple[np.ndarray, ContourMetrics]:
+    """Run ``ref`` (within the machine's limits, unless ``checked`` is False) and measure its contour error."""
+    if checked:
+        assert_within_limits(ref, machine.limits)
     out = machine.run(ref, seed=seed).measured
     return out, l1_l2_linf(Trajectory(out, rate_hz=ref.rate_hz), contour)
 
@@ -241,7 +245,9 @@ def refine(
     ilc = updater(method, problem, models, start, settings, optimizer)
     say("measuring the floor and the baseline")
     fl = floor(machine, r0, contour, floor_seeds(settings))
-    _, base = _measure(machine, baseline(contour, r0.duration_s, rate), contour, seed0)
+    # the same-time baseline is played as it is, as by `precomp optimize --run`: its constant progress speed turns
+    # sharp corners with more than the machine's acceleration, which the machine's setpoint limiter clips
+    _, base = _measure(machine, baseline(contour, r0.duration_s, rate), contour, seed0, checked=False)
     refs, outs, records = [r0.r.copy()], [], []
     for k in range(1, trials + 1):
         ref = Trajectory(refs[-1], rate_hz=rate, meta={**r0.meta, "method": f"precomp refine ({method})", "trial": k})

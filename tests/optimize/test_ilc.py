@@ -1,6 +1,7 @@
-"""Iterative learning control (precomp.optimize.ilc): on a known linear plant with additive noise both updates reach
-the noise floor within a few trials, every reference stays within the limits, and the corrected model keeps
-stage 2's fast paths."""
+"""Iterative learning control (precomp.optimize.ilc): on a known linear plant with additive noise the model-based
+updates (Gauss-Newton, stage 2 again) and the lifted LTI one reach the noise floor within a few trials, the default
+(robust) update learns, every reference stays within the limits, and the corrected model keeps stage 2's fast
+paths."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from precomp.optimize.ilc import (
     LiftedILC,
     RefineSettings,
     backtrack,
+    gauss_newton_step,
     lifted_response,
     lowpass,
     refine_settings,
@@ -95,12 +97,33 @@ def noise_floor(setup, r: np.ndarray) -> float:
     return floor(setup.plant, Trajectory(r, rate_hz=RATE), setup.problem.contour, list(range(200, 210))).l2_m
 
 
-def test_model_based_ilc_reaches_the_noise_floor_within_the_limits(setup) -> None:
-    ilc = AnnILC(setup.problem, (setup.model, setup.model), setup.start, optimizer=OPTIMIZER)
+# the Gauss-Newton update tuned for a model that is nearly exact (the plant is 3 % slower): a small input weight and
+# no robustness filter (refine.toml's defaults are robust to the simulated stage's far larger model error instead)
+EXACT_GN = refine_settings().with_ilc(update="gauss_newton", target="contour", step=1.0, memory=0, weight_input=1e-4,
+                                      lowpass_hz=0.0)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [EXACT_GN, refine_settings().with_ilc(update="stage2", step=1.0, memory=0, lowpass_hz=40.0)],
+    ids=["gauss_newton", "stage2"],
+)
+def test_model_based_ilc_reaches_the_noise_floor_within_the_limits(setup, settings) -> None:
+    ilc = AnnILC(setup.problem, (setup.model, setup.model), setup.start, settings, optimizer=OPTIMIZER)
     refs, l2 = trials(setup, ilc, TRIALS)
     fl = noise_floor(setup, refs[-1])
     assert l2[0] > 4 * fl  # the model's error is well above the floor on the first try
-    assert l2[-1] <= 1.3 * fl, (l2, fl)
+    assert l2[-1] <= 1.3 * fl, (l2, fl)  # measured 1.10 (gauss_newton)
+    for r in refs:
+        assert check_limits(Trajectory(r, rate_hz=RATE), LIMITS) == []
+
+
+def test_the_default_update_learns_on_the_linear_plant_within_the_limits(setup) -> None:
+    """refine.toml's update (step 0.5 on the latest trial, 40 Hz robustness filter): a third of the first try's
+    error after 4 trials (measured 4.9 → 1.6 × the floor), every reference within the limits."""
+    ilc = AnnILC(setup.problem, (setup.model, setup.model), setup.start, optimizer=OPTIMIZER)
+    refs, l2 = trials(setup, ilc, TRIALS)
+    assert l2[-1] < 0.5 * l2[0] and l2[-1] < l2[1], l2
     for r in refs:
         assert check_limits(Trajectory(r, rate_hz=RATE), LIMITS) == []
 
@@ -170,3 +193,15 @@ def test_the_settings_are_checked() -> None:
         refine_settings().with_ilc(step=0.0)
     with pytest.raises(PrecompError, match="no_such_key"):
         refine_settings().with_lti(no_such_key=1.0)
+    with pytest.raises(PrecompError, match="update"):
+        refine_settings().with_ilc(update="newton")
+    with pytest.raises(PrecompError, match="target"):
+        refine_settings().with_ilc(target="nearest")
+
+
+def test_the_gauss_newton_step_inverts_a_known_response() -> None:
+    """With no weight the step is J⁻¹ e; a weight shortens it."""
+    J = np.tril(np.full((6, 6), 0.3)) + 0.7 * np.eye(6)
+    e = np.linspace(-1.0, 2.0, 6)
+    assert np.allclose(J @ gauss_newton_step(J, e, 0.0), e)
+    assert np.linalg.norm(gauss_newton_step(J, e, 0.1)) < np.linalg.norm(gauss_newton_step(J, e, 0.0))

@@ -69,9 +69,10 @@ def test_the_floor_of_a_noise_free_machine_is_zero(problem) -> None:
         wf.floor(Exact(), ref, problem.contour, [0])
 
 
-def test_refine_reports_the_issues_shape_and_keeps_the_limits(bundle, problem) -> None:
+@pytest.mark.parametrize("method", ["lti", "ann"])
+def test_refine_reports_the_issues_shape_and_keeps_the_limits(bundle, problem, method) -> None:
     machine, models = bundle
-    result = wf.refine(problem, machine, models, 2, method="lti", seed0=3)
+    result = wf.refine(problem, machine, models, 2, method=method, seed0=3)
     out = result.to_json()
     assert set(out) == {"floor", "baseline", "trials", "final"}
     assert set(out["floor"]) == {"l1_um", "l2_um", "linf_um"} == set(out["baseline"])
