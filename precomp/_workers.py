@@ -21,6 +21,7 @@ import sys
 import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 from typing import Any, TypeVar
 
 T = TypeVar("T")
@@ -87,9 +88,26 @@ class WorkerPool(ProcessPoolExecutor):
         for proc in processes:
             with contextlib.suppress(Exception):
                 proc.join(timeout=1.0)
-                if proc.is_alive():  # SIGTERM not acted on within a second (a loaded machine): SIGKILL
+                if running(proc.pid):  # SIGTERM not acted on within a second (a loaded machine): SIGKILL
                     proc.kill()
                     proc.join(timeout=1.0)
+
+
+def running(pid: int | None) -> bool:
+    """Whether process ``pid`` still runs (not gone, not a zombie). ``Process.is_alive`` cannot tell once the
+    executor's own thread has reaped the child: its ``waitpid`` then fails and it reports the child alive."""
+    if pid is None:
+        return False
+    if Path("/proc").is_dir():  # Linux: the process's state, Z for a zombie; no entry once it is reaped
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+        except (OSError, IndexError):
+            return False
+    try:
+        os.kill(pid, 0)
+    except (ProcessLookupError, PermissionError):
+        return False
+    return True
 
 
 def worker_pool(workers: int) -> WorkerPool:

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from precomp._workers import THREAD_VARS, call_interruptibly, interruptible, worker_pool
+from precomp._workers import THREAD_VARS, call_interruptibly, interruptible, running, worker_pool
 
 linux = pytest.mark.skipif(sys.platform != "linux", reason="/proc/self/environ: Linux")
 
@@ -58,7 +58,7 @@ def test_a_pool_left_by_an_interrupt_terminates_its_workers_at_once():
         processes = list(pool._processes.values())
         raise KeyboardInterrupt
     assert time.monotonic() - t0 < 5.0
-    assert processes and not any(p.is_alive() for p in processes)
+    assert processes and not any(running(p.pid) for p in processes)
     assert all(f.cancelled() or f.done() for f in futures)
 
 
