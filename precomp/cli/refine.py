@@ -25,9 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="refine a contour's optimized reference with trial runs (iterative learning control)",
         description=(
             "Start from precomp optimize's reference for one contour and, after each trial (a run with a fresh "
-            "seed), update it by model-based ILC: stage 2 solved again with each axis's ANN corrected by the mean "
-            "measured residual of the trials so far (--method ann), or by lifted norm-optimal ILC on the LTI model "
-            "(--method lti). Prints L1/L2/L-inf per trial, each as a multiple of the floor (what run-to-run "
+            "seed), update it by model-based ILC (--method ann: a Gauss-Newton step through each axis's ANN "
+            "towards the target, from the measured residual, refine.toml [ilc] update; or stage 2 solved again with "
+            "the ANNs corrected by it) or by lifted norm-optimal ILC on the LTI model (--method lti). Prints L1/L2/L-inf per trial, each as a multiple of the floor (what run-to-run "
             "variation alone leaves), and of the final reference on a fresh seed. On a machine precomp cannot "
             "drive: --state DIR writes the reference to play (DIR/next.csv); each next call with --trial-log "
             "LOG.mcap (the imported log of that trial) writes the next one."
