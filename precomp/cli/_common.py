@@ -49,6 +49,32 @@ def add_machine_option(parser: argparse.ArgumentParser, default: str) -> None:
     )
 
 
+def add_problem_options(parser: argparse.ArgumentParser) -> None:
+    """What ``optimize`` and ``refine`` take alike: the part, the output's a_max / v_max, the tolerance, the models
+    and their machine (:func:`check_problem_options` checks them)."""
+    parser.add_argument(
+        "part", metavar="PART.svg", help="SVG part file, or the name of a bundled geometry (letter_r.svg)"
+    )
+    parser.add_argument("--amax", type=float, required=True, metavar="A", help="acceleration limit of the output, m/s²")
+    parser.add_argument(
+        "--vmax", type=float, metavar="V", help="velocity limit of the output, m/s (default: machine's)"
+    )
+    parser.add_argument(
+        "--tol-um", type=float, metavar="MU", help="contour tolerance μ in µm (default: optimize.toml [problem] tol_um)"
+    )
+    parser.add_argument("--models", metavar="DIR", help="model folder (default: the shipped models/)")
+    add_machine_option(parser, "the machine the models were made for")
+
+
+def check_problem_options(args: argparse.Namespace) -> None:
+    """The options of :func:`add_problem_options`, before anything is loaded."""
+    positive(args.amax, "--amax", "m/s²")
+    positive(args.vmax, "--vmax", "m/s")
+    positive(args.tol_um, "--tol-um", "µm")
+    if args.models is not None and not Path(args.models).is_dir():
+        raise PrecompError(f"--models: {args.models}: no such model folder")
+
+
 def print_json(obj: Any) -> None:
     """Print exactly one JSON object on stdout."""
     json.dump(obj, sys.stdout, indent=None, separators=(", ", ": "))

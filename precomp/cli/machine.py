@@ -25,6 +25,7 @@ from precomp.machine.presets import (
     preset_hash,
     preset_jerk,
     preset_limits,
+    preset_motor,
     preset_path,
     preset_rate_hz,
 )
@@ -215,12 +216,6 @@ def machine_summary(preset: dict, where: Path) -> dict:
         }
         for i, a in enumerate(limits.axes)
     }
-    n = len(limits.axes)
-    motor = {
-        k: [float(x) for x in np.broadcast_to(np.asarray(v, dtype=float), (n,))]
-        for k, v in preset.get("motor", {}).items()
-        if k != "description"
-    }
     effects = {k: bool(v.get("enabled")) for k, v in preset.items() if isinstance(v, dict) and "enabled" in v}
     return {
         "name": head["name"],
@@ -231,7 +226,7 @@ def machine_summary(preset: dict, where: Path) -> dict:
         "axes": list(limits.axes),
         "rate_hz": preset_rate_hz(preset),
         "limits": per_axis,
-        "motor": motor,
+        "motor": preset_motor(preset),
         "simulated": effects,
         # the periods train gives the ANN's periodic features (none: estimated from the data)
         "periodic_features_m": motor_periods(preset),

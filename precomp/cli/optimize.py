@@ -32,14 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "simulated stage and reports each contour and the job."
         ),
     )
-    p.add_argument("part", metavar="PART.svg", help="SVG part file, or the name of a bundled geometry (letter_r.svg)")
-    p.add_argument("--amax", type=float, required=True, metavar="A", help="acceleration limit of the output, m/s²")
-    p.add_argument("--vmax", type=float, metavar="V", help="velocity limit of the output, m/s (default: machine's)")
-    p.add_argument(
-        "--tol-um", type=float, metavar="MU", help="contour tolerance μ in µm (default: optimize.toml [problem] tol_um)"
-    )
-    p.add_argument("--models", metavar="DIR", help="model folder (default: the shipped models/)")
-    check.add_machine_option(p, "the machine the models were made for")
+    check.add_problem_options(p)
     p.add_argument(
         "-o",
         "--output",
@@ -123,9 +116,7 @@ def cmd_optimize(args: argparse.Namespace) -> int:
 
 def _check_options(args: argparse.Namespace, source: object) -> None:
     """Every option of ``optimize``, before anything is loaded or solved."""
-    check.positive(args.amax, "--amax", "m/s²")
-    check.positive(args.vmax, "--vmax", "m/s")
-    check.positive(args.tol_um, "--tol-um", "µm")
+    check.check_problem_options(args)
     check.seed(args.seed)
     for k in args.contour or ():
         check.at_least(k, 0, "--contour")
@@ -133,8 +124,6 @@ def _check_options(args: argparse.Namespace, source: object) -> None:
         raise PrecompError(f"-o: {args.output}: an MCAP output is a run log; add --run, or write .csv or .npz")
     check.output_file(args.output, "-o", (".csv", ".npz", ".mcap"), inputs=[source])  # .pvt.csv ends in .csv
     check.output_file(args.plot, "--plot", PLOT_SUFFIXES, inputs=[source, args.output])
-    if args.models is not None and not Path(args.models).is_dir():
-        raise PrecompError(f"--models: {args.models}: no such model folder")
 
 
 class _Clock:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from precomp.cli import _common as check
 from precomp.cli._common import PLOT_SUFFIXES, print_json, resolve_part
@@ -34,14 +33,9 @@ def register(sub: argparse._SubParsersAction) -> None:
             "LOG.mcap (the imported log of that trial) writes the next one."
         ),
     )
-    p.add_argument("part", metavar="PART.svg", help="SVG part file, or the name of a bundled geometry (letter_r.svg)")
-    p.add_argument("--amax", type=float, required=True, metavar="A", help="acceleration limit of the output, m/s²")
-    p.add_argument("--vmax", type=float, metavar="V", help="velocity limit of the output, m/s (default: machine's)")
-    p.add_argument("--tol-um", type=float, metavar="MU", help="contour tolerance μ in µm (default: optimize.toml's)")
+    check.add_problem_options(p)
     p.add_argument("--trials", type=int, metavar="K", help="trial runs on the (simulated) machine (1 to 50)")
     p.add_argument("--method", choices=METHODS, default="ann", help="ann: model-based ILC (default); lti: lifted ILC")
-    p.add_argument("--models", metavar="DIR", help="model folder (default: the shipped models/)")
-    check.add_machine_option(p, "the machine the models were made for")
     p.add_argument("--seed", type=int, default=0, help="seed of the baseline and trial 1; trial k: seed + k - 1")
     p.add_argument("--contour", type=int, default=0, metavar="K", help="which contour, 0-based (default 0)")
     p.add_argument("-o", "--output", metavar="FINAL.csv|.npz", help="where to write the final reference")
@@ -109,9 +103,7 @@ def _external(args: argparse.Namespace, problem, machine, models, progress, name
 
 def _check_options(args: argparse.Namespace, source: object) -> None:
     """Every option of ``refine``, before anything is loaded or solved."""
-    check.positive(args.amax, "--amax", "m/s²")
-    check.positive(args.vmax, "--vmax", "m/s")
-    check.positive(args.tol_um, "--tol-um", "µm")
+    check.check_problem_options(args)
     check.seed(args.seed)
     check.at_least(args.contour, 0, "--contour")
     if args.state is None:
@@ -124,8 +116,6 @@ def _check_options(args: argparse.Namespace, source: object) -> None:
         check.output_file(args.plot, "--plot", PLOT_SUFFIXES, inputs=[source, args.output])
     else:
         check.refine_state(args.state, args.trial_log, [args.trials, args.output, args.plot])
-    if args.models is not None and not Path(args.models).is_dir():
-        raise PrecompError(f"--models: {args.models}: no such model folder")
 
 
 def _print_table(result: RefineResult, written: str | None) -> None:

@@ -9,7 +9,15 @@ import numpy as np
 
 from precomp import __version__
 from precomp.errors import LimitViolation
-from precomp.machine.presets import check_preset, load_preset, preset_hash, preset_jerk, preset_limits, preset_rate_hz
+from precomp.machine.presets import (
+    check_preset,
+    load_preset,
+    preset_hash,
+    preset_jerk,
+    preset_limits,
+    preset_motor,
+    preset_rate_hz,
+)
 from precomp.trajectory import DEFAULT_RATE_HZ, Limits, Trajectory, Violation, check_limits
 
 if TYPE_CHECKING:
@@ -58,13 +66,7 @@ class Machine(ABC):
     def motor(self) -> dict[str, list[float]]:
         """What the machine file says of the motors (``[motor]``: ``magnet_pitch_m``, ``pole_pair_period_m``, per
         axis, m); empty where it says nothing."""
-        n = len(self.axes)
-        table = self.preset.get("motor", {})
-        return {
-            k: np.broadcast_to(np.asarray(v, dtype=float), (n,)).tolist()
-            for k, v in table.items()
-            if k != "description"
-        }
+        return preset_motor(self.preset)
 
     @property
     def name(self) -> str:

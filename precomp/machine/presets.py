@@ -158,6 +158,16 @@ def preset_jerk(preset: dict[str, Any]) -> np.ndarray | None:
     return np.broadcast_to(np.asarray(jerk, dtype=float), (len(preset["machine"]["axes"]),)).astype(float)
 
 
+def preset_motor(preset: dict[str, Any]) -> dict[str, list[float]]:
+    """What the machine file says of the motors (``[motor]``: ``magnet_pitch_m``, ``pole_pair_period_m``, per axis,
+    m); empty where it says nothing."""
+    n = len(preset["machine"]["axes"])
+    table = preset.get("motor", {})
+    return {
+        k: np.broadcast_to(np.asarray(v, dtype=float), (n,)).tolist() for k, v in table.items() if k != "description"
+    }
+
+
 def motor_periods(preset: dict[str, Any]) -> dict[str, list[list[float]]]:
     """The position periods (m) of each axis's motor forces that precomp's models have features for:
     ``{"position_m": [[...], ...], "force_m": [[...], ...]}``, one list per axis.

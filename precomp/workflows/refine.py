@@ -79,16 +79,6 @@ def floor_seeds(settings: RefineSettings | None = None, count: int | None = None
 # --------------------------------------------------------------------------- results
 
 
-def _um(m: ContourMetrics) -> dict[str, float]:
-    return {"l1_um": m.l1_m * 1e6, "l2_um": m.l2_m * 1e6, "linf_um": m.linf_m * 1e6}
-
-
-def improvement(measured: ContourMetrics, base: ContourMetrics) -> dict[str, float]:
-    """100 · (baseline − measured) / baseline per norm, %."""
-    pairs = {"l1": (measured.l1_m, base.l1_m), "l2": (measured.l2_m, base.l2_m), "linf": (measured.linf_m, base.linf_m)}
-    return {k: 100.0 * (b - m) / b for k, (m, b) in pairs.items()}
-
-
 def times_floor(measured: ContourMetrics, fl: ContourMetrics) -> dict[str, float]:
     """measured / floor in L1, L2, L∞."""
     return {"l1": measured.l1_m / fl.l1_m, "l2": measured.l2_m / fl.l2_m, "linf": measured.linf_m / fl.linf_m}
@@ -133,19 +123,19 @@ class RefineResult:
         "improvement_pct", "x_floor": {"l2", "linf"}}}`` (µm, %)."""
         x = times_floor(self.final, self.floor)
         return {
-            "floor": _um(self.floor),
-            "baseline": _um(self.baseline),
+            "floor": self.floor.norms_um(),
+            "baseline": self.baseline.norms_um(),
             "trials": [
                 {
                     "trial": t.trial,
-                    "measured": _um(t.measured),
-                    "improvement_pct": improvement(t.measured, self.baseline),
+                    "measured": t.measured.norms_um(),
+                    "improvement_pct": t.measured.improvement_pct(self.baseline),
                 }
                 for t in self.trials
             ],
             "final": {
-                "measured": _um(self.final),
-                "improvement_pct": improvement(self.final, self.baseline),
+                "measured": self.final.norms_um(),
+                "improvement_pct": self.final.improvement_pct(self.baseline),
                 "x_floor": {"l2": x["l2"], "linf": x["linf"]},
             },
         }
@@ -166,7 +156,7 @@ class RefineResult:
                     "alpha": t.alpha,
                     "note": t.note,
                     "update_s": t.update_s,
-                    "predicted_next": None if t.predicted_next is None else _um(t.predicted_next),
+                    "predicted_next": None if t.predicted_next is None else t.predicted_next.norms_um(),
                 }
                 for t in self.trials
             ],
@@ -431,7 +421,7 @@ def next_reference(
     )
     step = ilc.update(refs, outs, progress)
     measured = l1_l2_linf(Trajectory(outs[-1], rate_hz=problem.rate_hz), problem.contour)
-    record = {"trial": k, "measured": _um(measured), "alpha": step.alpha, "note": step.note}
+    record = {"trial": k, "measured": measured.norms_um(), "alpha": step.alpha, "note": step.note}
     nxt = Trajectory(
         step.r, rate_hz=problem.rate_hz, meta={"method": f"precomp refine ({state['method']})", "trial": k + 1}
     )
