@@ -37,8 +37,18 @@ def single_threaded() -> None:
         torch.set_num_threads(1)
 
 
+_IN_WORKER = False
+
+
+def in_worker() -> bool:
+    """Whether this process is one of a pool's workers (which share the cores with their siblings)."""
+    return _IN_WORKER
+
+
 def _init_worker() -> None:
     """A worker's start: Ctrl-C is the parent's to handle (it stops the pool); one thread everywhere."""
+    global _IN_WORKER
+    _IN_WORKER = True
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     single_threaded()
 

@@ -141,12 +141,12 @@ def _speed_caps(tan: np.ndarray, cn: np.ndarray, a: np.ndarray, vmax: np.ndarray
     return np.where(done, uv, lo_u)
 
 
-def _sdd_scalar(u: float, tan: np.ndarray, cn: np.ndarray, a: np.ndarray) -> tuple[float, float]:
+def _sdd_scalar(u: float, tan: list[float], cn: list[float], a: list[float]) -> tuple[float, float]:
     """:func:`_sdd_interval` for one point (plain floats: it runs inside the sequential passes)."""
     lo, hi = -math.inf, math.inf
     for i in range(2):
-        c = u * float(cn[i])
-        t = float(tan[i])
+        c = u * cn[i]
+        t = tan[i]
         if abs(t) > 1e-12:
             b1, b2 = (-a[i] - c) / t, (a[i] - c) / t
             lo, hi = max(lo, min(b1, b2)), min(hi, max(b1, b2))
@@ -162,11 +162,12 @@ def _forward_backward(ell: np.ndarray, tan: np.ndarray, cn: np.ndarray, a: np.nd
     u[0] = u[-1] = 0.0
     a_f = [float(a[0]), float(a[1])]
     ell_f = [float(x) for x in ell]
+    tan_f, cn_f = tan.tolist(), cn.tolist()  # plain floats: indexing numpy rows per point cost most of the time
     for k in range(n - 2, -1, -1):  # backward: be able to brake for everything ahead
-        lo, _ = _sdd_scalar(u[k + 1], tan[k + 1], cn[k + 1], a_f)
+        lo, _ = _sdd_scalar(u[k + 1], tan_f[k + 1], cn_f[k + 1], a_f)
         u[k] = min(u[k], u[k + 1] - 2.0 * ell_f[k] * min(lo, 0.0))
     for k in range(n - 1):  # forward: accelerate as hard as allowed, never above the backward profile
-        _, hi = _sdd_scalar(u[k], tan[k], cn[k], a_f)
+        _, hi = _sdd_scalar(u[k], tan_f[k], cn_f[k], a_f)
         u[k + 1] = min(u[k + 1], u[k] + 2.0 * ell_f[k] * max(hi, 0.0))
     return np.maximum(np.array(u), 0.0)
 

@@ -38,7 +38,7 @@ class Stage1Settings:
     plan_band_fraction: float
     corner_snap_deg: float
     min_points: int
-    max_points: int
+    full_horizon_max_points: int
     rk4_substeps: int
     rk4_max_lambda_h: float
     dtau_growth: float
@@ -83,8 +83,8 @@ class Stage1Settings:
             raise PrecompError(f"stage 1: acceleration_operator is 'chord' or 'paper', got {op!r}")
         if not 0 < self.plan_band_fraction <= 1:
             raise PrecompError(f"stage 1: plan_band_fraction must be in (0, 1], got {self.plan_band_fraction}")
-        if self.rk4_substeps < 1 or self.min_points < 3 or self.max_points < self.min_points:
-            raise PrecompError("stage 1: need rk4_substeps >= 1 and 3 <= min_points <= max_points")
+        if self.rk4_substeps < 1 or self.min_points < 3 or self.full_horizon_max_points < self.min_points:
+            raise PrecompError("stage 1: need rk4_substeps >= 1 and 3 <= min_points <= full_horizon_max_points")
         for name in ("output_limit_margin", "guess_limit_margin"):
             if not 0 <= getattr(self, name) < 0.5:
                 raise PrecompError(f"stage 1: {name} must be in [0, 0.5), got {getattr(self, name)}")
@@ -98,9 +98,12 @@ class Stage2Settings:
 
     solver: str
     qp_tol: float
+    qp_max_iter: int
     sqp_max_iter: int
     sqp_trust_um: float
     sqp_rtol: float
+    sqp_band_samples: int
+    sqp_resolves: int
     penalty_per_um: float
     aim_band_fraction: float
     smooth_weight: float
@@ -121,6 +124,7 @@ class Stage2Settings:
     mu_oracle: str
     print_level: int
     torch_threads: int
+    axis_threads: int
     ipopt: dict[str, Any]
     bound_margin: float
     workspace_margin_m: float
@@ -132,8 +136,14 @@ class Stage2Settings:
         """Refuse values that cannot work, in one line."""
         if self.solver not in STAGE2_SOLVERS:
             raise PrecompError(f"stage 2: solver is one of {', '.join(STAGE2_SOLVERS)}, got {self.solver!r}")
-        if self.sqp_max_iter < 1 or not self.sqp_trust_um > 0 or not self.qp_tol > 0:
-            raise PrecompError("stage 2: need sqp_max_iter >= 1, sqp_trust_um > 0 and qp_tol > 0")
+        if min(self.sqp_max_iter, self.qp_max_iter) < 1 or not self.sqp_trust_um > 0 or not self.qp_tol > 0:
+            raise PrecompError("stage 2: need sqp_max_iter >= 1, qp_max_iter >= 1, sqp_trust_um > 0 and qp_tol > 0")
+        if self.axis_threads < 1:
+            raise PrecompError(f"stage 2: axis_threads must be >= 1, got {self.axis_threads}")
+        if self.sqp_resolves < 0:
+            raise PrecompError(f"stage 2: sqp_resolves must be >= 0, got {self.sqp_resolves}")
+        if self.sqp_band_samples < 0:
+            raise PrecompError(f"stage 2: sqp_band_samples must be >= 0, got {self.sqp_band_samples}")
         if self.window_samples < 2 or not 0 <= self.overlap_samples < self.window_samples:
             raise PrecompError(
                 f"stage 2: need window_samples >= 2 and 0 <= overlap_samples < window_samples, "

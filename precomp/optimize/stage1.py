@@ -258,9 +258,10 @@ class _Boundary:
 
 
 def n_points_for(length_m: float, tol_m: float, config: Stage1Settings) -> int:
-    """N from the contour length and the tolerance: Δs = spacing_per_tolerance·μ, clamped to the limits."""
+    """N from the contour length and the tolerance: Δs = spacing_per_tolerance·μ at any length, at least
+    ``min_points`` (longer contours than ``full_horizon_max_points`` are solved in receding windows)."""
     n = math.ceil(length_m / (config.spacing_per_tolerance * tol_m)) + 1
-    return int(min(max(n, config.min_points), config.max_points))
+    return int(max(n, config.min_points))
 
 
 def corner_arc_lengths(contour: Contour, min_turn_deg: float) -> np.ndarray:
@@ -826,10 +827,14 @@ def solve_stage1(
     v_max per axis; the workspace bounds r and γ. ``n_points`` overrides N (default from the length and μ, see
     ``optimize.toml``). ``progress`` receives one-line status strings (per IPOPT iteration). Raises
     :class:`Stage1Error` (a PrecompError) when no trajectory within the tolerance is found; its ``result``
-    holds the best iterate flagged ``success=False``.
+    holds the best iterate flagged ``success=False``. A contour of more than ``full_horizon_max_points`` points
+    is solved in receding windows (:func:`solve_stage1_receding`).
     """
     cfg = _settings(settings)
-    model, path, guess, scale = _setup(problem, lti, cfg, n_points)
+    n = n_points if n_points is not None else n_points_for(float(problem.contour.length), problem.tol_m, cfg)
+    if n > cfg.full_horizon_max_points:
+        return solve_stage1_receding(problem, lti, cfg, n_points=n, progress=progress)
+    model, path, guess, scale = _setup(problem, lti, cfg, n)
     idx = np.arange(path.s.shape[0])
     guess_T = float(np.sum(guess.dtau))
     nlp = _NLP(path, idx, model, scale, _Boundary(end_at_rest=cfg.end_at_rest), cfg, guess_T, guess.dtau).setup()

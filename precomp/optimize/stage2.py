@@ -40,13 +40,14 @@ import math
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from precomp._workers import interruptible
+from precomp._workers import in_worker, interruptible
 from precomp.errors import PrecompError
 from precomp.metrics import deviation
 from precomp.optimize import ipopt, sqp
@@ -186,10 +187,29 @@ def _has_band_jacobian(model: Any) -> bool:
         return False
 
 
-class _WindowModel:
-    """Both axes on one window: e(δr) = (f(r_base + δr) − Ξ̄) in µm and its sparse Jacobian, cached."""
+_AXIS_POOL: ThreadPoolExecutor | None = None
+_SQP_FALLBACK_EXCESS_UM = 0.01  # an excess over μ the SQP left (µm) above which IPOPT goes on from its result
 
-    def __init__(self, models: Sequence[Any], prefix_r: np.ndarray, base_r: np.ndarray, target: np.ndarray) -> None:
+
+def _per_axis(fn: Callable[[int], Any], n_axes: int, threads: int) -> list[Any]:
+    """[fn(0), …, fn(n_axes − 1)], on up to ``threads`` threads (torch runs the networks without the GIL), one
+    thread in a pool's worker process (its siblings have the other cores)."""
+    global _AXIS_POOL
+    if threads <= 1 or n_axes < 2 or in_worker():
+        return [fn(a) for a in range(n_axes)]
+    if _AXIS_POOL is None:
+        _AXIS_POOL = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="precomp-axis")
+    return list(_AXIS_POOL.map(fn, range(n_axes)))
+
+
+class _WindowModel:
+    """Both axes on one window: e(δr) = (f(r_base + δr) − Ξ̄) in µm and its sparse Jacobian, cached; the axes'
+    networks run side by side on ``threads`` threads."""
+
+    def __init__(
+        self, models: Sequence[Any], prefix_r: np.ndarray, base_r: np.ndarray, target: np.ndarray, threads: int = 1
+    ) -> None:
+        self.threads = threads
         self.L = base_r.shape[0]
         self.prefix_r = prefix_r  # (P, 2) m, fixed
         self.base_r = base_r  # (L, 2) m
@@ -215,9 +235,8 @@ class _WindowModel:
         if self._cache_f is not None and self._cache_f[0] == key:
             return self._cache_f[1]
         self.n_f += 1
-        out = np.concatenate(
-            [(ev.outputs(self.seq(dr_um, a)) - self.target[:, a]) * UM for a, ev in enumerate(self.axes)]
-        )
+        outs = _per_axis(lambda a: self.axes[a].outputs(self.seq(dr_um, a)), len(self.axes), self.threads)
+        out = np.concatenate([(y - self.target[:, a]) * UM for a, y in enumerate(outs)])
         self._cache_f = (key, out)
         return out
 
@@ -227,7 +246,7 @@ class _WindowModel:
         if self._cache_j is not None and self._cache_j[0] == key:
             return self._cache_j[1]
         self.n_j += 1
-        both = [ev.jacobian_values(self.seq(dr_um, a)) for a, ev in enumerate(self.axes)]
+        both = _per_axis(lambda a: self.axes[a].jacobian_values(self.seq(dr_um, a)), len(self.axes), self.threads)
         out = np.concatenate([v for _, v in both])[self._order]
         if all(y is not None for y, _ in both):
             e = np.concatenate([(y - self.target[:, a]) * UM for a, (y, _) in enumerate(both)])
@@ -469,7 +488,7 @@ class _WindowNLP:
         self.nx = 5 * L
         self.i_dr, self.i_e, self.i_sig = 0, 2 * L, 4 * L
         p0 = max(0, s - pb.history)
-        self.wm = _WindowModel(pb.models, r[p0:s], r[s:e].copy(), pb.target[s:e])
+        self.wm = _WindowModel(pb.models, r[p0:s], r[s:e].copy(), pb.target[s:e], pb.cfg.axis_threads)
         self.nrm = pb.normal[s:e]
         self.mu_um = pb.tol[s:e] * UM
         self.ends = _end_samples(s, e, pb.M, pb.cfg.end_samples)
@@ -548,7 +567,8 @@ class _WindowNLP:
             lin.add(A, c, -b, b)
 
     def _input_rows(self, lin: _Linear, a: int) -> None:
-        """Axis ``a``'s input r = r_base + δr within the machine's velocity/acceleration, at rest outside [0, M)."""
+        """Axis ``a``'s input r = r_base + δr within the machine's velocity/acceleration, at rest outside [0, M),
+        joined within them to the fixed samples before the window and to the warm start after it."""
         pb, s, e, L, base_r = self.pb, self.s, self.e, self.L, self.wm.base_r
         i0 = self.i_dr + a * L
         if s == 0:
@@ -560,6 +580,10 @@ class _WindowNLP:
         if e == pb.M:
             var = np.concatenate([var, [i0 + L - 1]])
             base = np.concatenate([base, [base_r[-1, a] * UM]])
+        else:  # the samples after the window (the next window's warm start) must follow on within the limits too
+            after = self.r[e : e + 2, a]
+            var = np.concatenate([var, -np.ones(len(after), dtype=int)])
+            base = np.concatenate([base, after * UM])
         dt, keep = 1.0 / pb.rate_hz, 1.0 - pb.cfg.bound_margin
         vlim = pb.limits.velocity_m_s[a] * keep * dt * UM
         alim = pb.limits.acceleration_m_s2[a] * keep * dt * dt * UM
@@ -655,6 +679,14 @@ class _WindowNLP:
         self.on_iter = on_iter
         if self.pb.cfg.solver == "sqp":
             best_x, status, iters = sqp.solve(self)
+            # σ is the excess over the aim band (aim_band_fraction · μ); beyond μ itself the SQP has stalled outside
+            # the tolerance (seen with barely trained models): the interior point, from where it stopped, got
+            # there where the SQP's trust region could not
+            beyond_mu = best_x[self.i_sig :] - self.mu_um * (1.0 / self.pb.cfg.aim_band_fraction - 1.0)
+            if float(beyond_mu.max(initial=0.0)) > _SQP_FALLBACK_EXCESS_UM:
+                self.x0 = best_x
+                best_x, status, more = self._solve_ipopt()
+                iters += more
         else:
             best_x, status, iters = self._solve_ipopt()
         return self.wm.base_r + best_x[: self.i_e].reshape(2, self.L).T / UM, status, iters

@@ -128,9 +128,10 @@ def test_ctrl_c_inside_ipopt_in_stage_1_stops_optimize(tmp_path):
     assert files_in(tmp_path) == []
 
 
-def test_ctrl_c_inside_ipopt_in_stage_2_stops_optimize_without_a_reference(tmp_path):
+def test_ctrl_c_inside_stage_2_stops_optimize_without_a_reference(tmp_path):
+    # a part whose stage 2 outlasts the progress lines' 5 s spacing (the SQP solves the short part's in < 1 s)
     out = tmp_path / "ref.csv"
-    stopped = interrupt(["optimize", SHORT_PART, "--amax", "3", "-o", out], tmp_path, "stage 2: iteration", 0.3)
+    stopped = interrupt(["optimize", "letter_u.svg", "--amax", "1", "-o", out], tmp_path, "stage 2: iteration", 0.3)
     assert_interrupted(stopped)
     assert "wrote" not in stopped.stdout
     assert files_in(tmp_path) == []  # no unconverged reference, no temporary file

@@ -305,7 +305,7 @@ def test_sqp_backend_reaches_the_interior_points_objective(which, fir, ann, corn
     the machine's limits, at an objective no worse than IPOPT's by more than 2 %, in fewer iterations."""
     target, alpha = corner
     models = (fir, fir) if which == "fir" else (ann, ann)
-    interior = _run(models, target, alpha)
+    interior = _run(models, target, alpha, solver="ipopt")
     sqp = _run(models, target, alpha, solver="sqp")
     assert sqp.success and sqp.improved, sqp.message
     assert not check_limits(Trajectory(sqp.r), LIMITS)
@@ -314,3 +314,32 @@ def test_sqp_backend_reaches_the_interior_points_objective(which, fir, ann, corn
     np.testing.assert_allclose(sqp.gamma, predict(models, sqp.r))
     with pytest.raises(PrecompError, match="solver"):
         small_config(solver="newton")
+
+
+def test_sqp_with_the_band_cut_reaches_the_full_bands_objective(fir):
+    """sqp_band_samples: the QPs see only the 10 most recent inputs of the models' 40-sample history; the rest
+    enters as the adjoint correction, so the SQP still ends near the full problem's objective (within 10 %;
+    without the correction 3.1× it). On the shipped networks the cut is measured by Table 3
+    (docs/optimization.md)."""
+    # a sharp corner at speed: the raw target breaks a_max, so the optimum keeps a cost well above zero
+    target, alpha = toy.corner_target(side_m=0.004, speed_m_s=0.05, radius_m=1e-5, dwell_s=0.05)
+    models = (fir, fir)
+    full = _run(models, target, alpha, solver="sqp", sqp_band_samples=0)
+    cut = _run(models, target, alpha, solver="sqp", sqp_band_samples=10)
+    assert full.objective_final > 1e-3 * full.objective_initial
+    assert cut.success and cut.improved, cut.message
+    assert not check_limits(Trajectory(cut.r), LIMITS)
+    assert cut.objective_final <= full.objective_final * 1.1
+    with pytest.raises(PrecompError, match="sqp_band_samples"):
+        small_config(sqp_band_samples=-1)
+
+
+def test_the_axes_on_two_threads_give_the_same_reference(ann, corner):
+    """axis_threads = 2 runs the two networks side by side: the same numbers as one after the other."""
+    target, alpha = corner
+    one = _run((ann, ann), target, alpha, axis_threads=1)
+    two = _run((ann, ann), target, alpha, axis_threads=2)
+    np.testing.assert_array_equal(one.r, two.r)
+    assert one.iterations == two.iterations
+    with pytest.raises(PrecompError, match="axis_threads"):
+        small_config(axis_threads=0)

@@ -148,9 +148,9 @@ def test_the_cli_writes_one_program_and_reports_the_job(fake_optimizer, tmp_path
 
 
 def test_the_real_optimizer_on_two_small_squares(tmp_path, stage):
-    """The shipped models, stage 2 cut to a few iterations: a two-contour program within the limits."""
+    """The shipped models, stage 2 cut to a few iterations (either backend): a two-contour program within the limits."""
     part = part_from_svg(SQUARES_SVG.encode(), "squares.svg")
-    settings = default_settings().with_stage2(max_iter=4)
+    settings = default_settings().with_stage2(max_iter=4, sqp_max_iter=4)
     job = optimize_job(part, stage, a_max=1.0, tol_m=50e-6, settings=settings, run=True)
     assert job.program.contours == [0, 1] and check_limits(job.program.trajectory, stage.limits) == []
     for result, seg in zip(job.contours, job.program.contour_segments, strict=True):
