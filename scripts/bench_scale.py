@@ -20,15 +20,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the scripts' own helpers
 
 import numpy as np  # noqa: E402
+from _provenance import commit  # noqa: E402
 
 
 def meander(length_m: float, row_m: float, pitch_m: float, step_m: float = 2e-4) -> np.ndarray:
@@ -174,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{out['exponent']:.3f}."
             ),
             "command": command,
-            "commit": _commit(),
+            "commit": commit(),
             "records": out["rows"],
         }
         path = args.results / "scale.json"
@@ -184,14 +185,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(out))
     return 0
-
-
-def _commit() -> str:
-    """The repository's HEAD, short (empty outside a git checkout)."""
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    except OSError:
-        return ""
 
 
 if __name__ == "__main__":

@@ -36,6 +36,9 @@ from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the scripts' own helpers
+
+from _provenance import commit  # noqa: E402
 
 from precomp.errors import PrecompError  # noqa: E402
 
@@ -253,23 +256,6 @@ def write_results(report: dict[str, Any], results_dir: str | Path, command: str,
     return path
 
 
-def _commit() -> str | None:
-    """The checkout's short commit hash, with "-dirty" if tracked files changed; None outside a git checkout."""
-    import subprocess
-
-    root = Path(__file__).resolve().parent.parent
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short=7", "HEAD"], cwd=root, capture_output=True, text=True)
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True
-        )
-    except OSError:
-        return None
-    if head.returncode != 0:
-        return None
-    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
-
-
 def main(argv: list[str] | None = None) -> int:
     """Parse arguments, run, print; exit 2 with one line on a PrecompError (e.g. no optimizer yet)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -314,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
 
         argv_used = sys.argv[1:] if argv is None else argv
         command = "python scripts/reproduce_table3.py " + shlex.join(argv_used)
-        print(f"wrote {write_results(report, args.results, command.strip(), _commit())}", file=sys.stderr)
+        print(f"wrote {write_results(report, args.results, command.strip(), commit())}", file=sys.stderr)
     return 0
 
 

@@ -16,11 +16,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
+import sys
 import time
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the scripts' own helpers
+
+from _provenance import commit  # noqa: E402
 
 ZOO = ("xy_heavy_gantry", "xy_light_fast", "xy_friction_cable")
 
@@ -115,7 +118,7 @@ def main() -> None:
             "criteria_met: L2 ≥ 70 %, L∞ ≥ 65 %, measured L∞ within the tolerance (20 µm)."
         ),
         "command": command,
-        "commit": _commit(),
+        "commit": commit(),
         "records": rows,
     }
     if args.results is not None:
@@ -125,14 +128,6 @@ def main() -> None:
         tmp.replace(path)
     if args.json:
         print(json.dumps(result))
-
-
-def _commit() -> str:
-    """The repository's HEAD, short (empty outside a git checkout)."""
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    except OSError:
-        return ""
 
 
 if __name__ == "__main__":
