@@ -153,17 +153,16 @@ def _tightened_step(
     rows = 2 * nlp.L + np.arange(len(on_r))  # the linear rows' places in g
     lba, uba = lba.copy(), uba.copy()
     y, _ = qp.solve(a_values, lba, uba, lbx, ubx, x)
-    lifted = None
-    for k in range(nlp.pb.cfg.sqp_resolves + 1):
-        if not np.all(np.isfinite(y)):
-            return y, None
-        lifted = nlp.lift(y[: nlp.i_e])
+    if not np.all(np.isfinite(y)):
+        return y, None
+    lifted = nlp.lift(y[: nlp.i_e])
+    for _ in range(nlp.pb.cfg.sqp_resolves):
         v = nlp.A_lin @ lifted
         excess = np.maximum(v - nlp.ub_lin, nlp.lb_lin - v)
         bad = np.zeros(len(on_r), dtype=bool)
         bad[on_r] = excess[on_r] > 0.5 * nlp.r_allow
         bad[~on_r] = excess[~on_r] > nlp.allowed
-        if not bad.any() or k == nlp.pb.cfg.sqp_resolves:
+        if not bad.any():
             break
         shift = np.where(on_r, 2.0, 1.0)[bad] * excess[bad]
         upper = (v > nlp.ub_lin)[bad]
@@ -171,7 +170,10 @@ def _tightened_step(
         lba[rows[bad][~upper]] += shift[~upper]
         crossed = lba > uba  # a row tightened past its other bound: pinned between them (OSQP refuses l > u)
         lba[crossed] = uba[crossed] = 0.5 * (lba[crossed] + uba[crossed])
-        y, _ = qp.solve(None, lba, uba, lbx, ubx, x)
+        tightened, _ = qp.solve(None, lba, uba, lbx, ubx, x)
+        if not np.all(np.isfinite(tightened)):  # the tightened QP failed: the last step solved stands
+            break
+        y, lifted = tightened, nlp.lift(tightened[: nlp.i_e])
     return y, lifted
 
 
