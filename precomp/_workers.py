@@ -89,7 +89,8 @@ class WorkerPool(ProcessPoolExecutor):
         return False
 
     def stop(self) -> None:
-        """Cancel what has not started and terminate the workers now (their results are lost)."""
+        """Cancel what has not started and terminate the workers now (their results are lost); every future is done
+        or cancelled on return."""
         processes = list((getattr(self, "_processes", None) or {}).values())
         for proc in processes:
             with contextlib.suppress(Exception):
@@ -101,6 +102,12 @@ class WorkerPool(ProcessPoolExecutor):
                 if running(proc.pid):  # SIGTERM not acted on within a second (a loaded machine): SIGKILL
                     proc.kill()
                     proc.join(timeout=1.0)
+        # the executor's manager thread marks the dead workers' futures broken: let it, so that every future is
+        # done or cancelled when the pool is left (it ends once it sees the workers gone)
+        manager = getattr(self, "_executor_manager_thread", None)
+        if manager is not None:
+            with contextlib.suppress(Exception):
+                manager.join(timeout=2.0)
 
 
 def running(pid: int | None) -> bool:
@@ -120,8 +127,21 @@ def running(pid: int | None) -> bool:
     return True
 
 
+_QUIET_TRACKER = "ignore::UserWarning:multiprocessing.resource_tracker"
+
+
+def _quiet_resource_tracker() -> None:
+    """Keep multiprocessing's resource tracker (a process of its own, started with the pool's first lock, which
+    takes its warning filters from ``PYTHONWARNINGS``) from printing "leaked semaphore" after a Ctrl-C: the pool's
+    locks are then already unlinked ("No such file or directory"), and it cleans up whatever is left anyway."""
+    current = os.environ.get("PYTHONWARNINGS", "")
+    if _QUIET_TRACKER not in current.split(","):
+        os.environ["PYTHONWARNINGS"] = f"{current},{_QUIET_TRACKER}" if current else _QUIET_TRACKER
+
+
 def worker_pool(workers: int) -> WorkerPool:
     """A pool of ``workers`` spawned processes, each single-threaded, that ignore Ctrl-C (the caller stops them)."""
+    _quiet_resource_tracker()
     return WorkerPool(max_workers=workers, mp_context=_SingleThreadedContext(), initializer=_init_worker)
 
 

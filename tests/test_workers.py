@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
 import sys
 import time
 
@@ -96,3 +97,20 @@ def test_call_interruptibly_stops_on_ctrl_c_before_the_kernel_returns():
     with pytest.raises(KeyboardInterrupt):
         call_interruptibly(time.sleep, 5.0)  # time.sleep releases the GIL, as a nogil kernel does
     assert time.monotonic() - t0 < 1.5
+
+
+@pytest.mark.parametrize("quiet", [False, True])
+def test_the_resource_tracker_keeps_quiet_about_a_pool_left_by_an_interrupt(quiet):
+    """A process that leaves with locks still registered (as the CLI does after Ctrl-C, by ``os._exit``): the
+    resource tracker warns of leaked semaphores unless the pool's filter is set (it still cleans them up)."""
+    code = (
+        "import multiprocessing as mp, os\n"
+        "from precomp._workers import _quiet_resource_tracker\n"
+        + ("_quiet_resource_tracker()\n" if quiet else "")
+        + "lock = mp.get_context('spawn').Lock()\n"
+        "os._exit(0)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert done.returncode == 0
+    assert ("leaked semaphore" in done.stderr) is not quiet, done.stderr
