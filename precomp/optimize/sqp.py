@@ -157,8 +157,7 @@ def _tightened_step(
         return y, None
     lifted = nlp.lift(y[: nlp.i_e])
     for _ in range(nlp.pb.cfg.sqp_resolves):
-        v = nlp.A_lin @ lifted
-        excess = np.maximum(v - nlp.ub_lin, nlp.lb_lin - v)
+        v, excess = nlp.linear_excess(lifted)
         bad = np.zeros(len(on_r), dtype=bool)
         bad[on_r] = excess[on_r] > 0.5 * nlp.r_allow
         bad[~on_r] = excess[~on_r] > nlp.allowed

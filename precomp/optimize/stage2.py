@@ -637,13 +637,17 @@ class _WindowNLP:
         z[i_sig:] = tolerance_excess(np.column_stack([ee[:L], ee[L:]]), self.nrm, self.mu_um, self.ends - self.s)
         return z
 
+    def linear_excess(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(the linear rows' values A z, µm, and by how much each is outside its bounds; ≤ 0 inside)."""
+        v = self.A_lin @ z
+        return v, np.maximum(v - self.ub_lin, self.lb_lin - v)
+
     def evaluate(self, xc: np.ndarray) -> tuple[float, bool, float]:
         """(penalised objective with γ = f(r), r within its bounds, worst output-bound excess in µm)."""
         i_e = self.i_e
         dr = xc[:i_e]
         z = self.lift(dr)
-        v = self.A_lin @ z
-        excess = np.maximum(v - self.ub_lin, self.lb_lin - v)
+        _, excess = self.linear_excess(z)
         # r's bounds were tightened by the margins; an iterate may use half of them (check_limits decides at the end)
         r_ok = bool(
             np.all(dr >= self.lbx[:i_e] - self.ws_allow)
@@ -684,15 +688,15 @@ class _WindowNLP:
             # there where the SQP's trust region could not
             beyond_mu = best_x[self.i_sig :] - self.mu_um * (1.0 / self.pb.cfg.aim_band_fraction - 1.0)
             if float(beyond_mu.max(initial=0.0)) > _SQP_FALLBACK_EXCESS_UM:
-                self.x0 = best_x
-                best_x, status, more = self._solve_ipopt()
+                best_x, status, more = self._solve_ipopt(start=best_x)
                 iters += more
         else:
             best_x, status, iters = self._solve_ipopt()
         return self.wm.base_r + best_x[: self.i_e].reshape(2, self.L).T / UM, status, iters
 
-    def _solve_ipopt(self) -> tuple[np.ndarray, str, int]:
-        """IPOPT on the lifted problem, with the constant (Gauss-Newton) Hessian and the models' band Jacobian."""
+    def _solve_ipopt(self, start: np.ndarray | None = None) -> tuple[np.ndarray, str, int]:
+        """IPOPT on the lifted problem, with the constant (Gauss-Newton) Hessian and the models' band Jacobian, from
+        ``start`` (default: the warm start)."""
         import casadi as ca
 
         cfg = self.pb.cfg
@@ -713,7 +717,8 @@ class _WindowNLP:
         )
         solver = ca.nlpsol("stage2", "ipopt", {"x": x, "f": f, "g": g}, opts)
         with interruptible():  # CasADi turns Ctrl-C into a failed solve: stop instead of keeping its iterate
-            sol = solver(x0=self.x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
+            x0 = self.x0 if start is None else start
+            sol = solver(x0=x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
         status, iters, _ = ipopt.outcome(solver.stats())
         final = np.asarray(sol["x"], dtype=float).ravel()
         val, ok = self.admissible(final)
