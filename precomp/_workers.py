@@ -92,6 +92,7 @@ class WorkerPool(ProcessPoolExecutor):
         """Cancel what has not started and terminate the workers now (their results are lost); every future is done
         or cancelled on return."""
         processes = list((getattr(self, "_processes", None) or {}).values())
+        manager = getattr(self, "_executor_manager_thread", None)  # shutdown() drops the reference: take it first
         for proc in processes:
             with contextlib.suppress(Exception):
                 proc.terminate()
@@ -104,7 +105,6 @@ class WorkerPool(ProcessPoolExecutor):
                     proc.join(timeout=1.0)
         # the executor's manager thread marks the dead workers' futures broken: let it, so that every future is
         # done or cancelled when the pool is left (it ends once it sees the workers gone)
-        manager = getattr(self, "_executor_manager_thread", None)
         if manager is not None:
             with contextlib.suppress(Exception):
                 manager.join(timeout=2.0)
