@@ -9,6 +9,7 @@ A :class:`~precomp.errors.PrecompError` becomes one line on stderr and exit stat
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import sys
 
@@ -111,4 +112,8 @@ def run() -> None:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(130)
+    # Interpreter shutdown ends with a full garbage collection over every object torch, casadi and scipy made
+    # (0.5-0.7 s with torch loaded, measured on the 2-core development machine); frozen, they are skipped and
+    # still freed by reference counting.
+    gc.freeze()
     sys.exit(status)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import sys
 import time
@@ -75,6 +76,9 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     clock.lap("models_s")
     part = load_part(source, origin_m=args.origin, limits=machine.limits)
     clock.lap("part_s")
+    # The libraries' objects live until exit: out of the collector's sight, every full collection of the solve no
+    # longer walks them (letter r at a_max 1: 0.48 s of collection after the imports, 0.25 s frozen).
+    gc.freeze()
     progress = None if args.quiet else _Progress()
     result = optimize_job(
         part,
