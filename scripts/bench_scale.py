@@ -1,7 +1,7 @@
 """How the optimizer's cost grows with a contour's length: one long meander optimized end to end per length.
 
 Usage: python scripts/bench_scale.py [--lengths 0.3,0.6,1.2,2.4] [--amax 1] [--tol-um 20] [--row-mm 80]
-       [--pitch-mm 4] [--models DIR] [--results DIR] [--json]
+       [--pitch-mm 4] [--models DIR] [--compare-beside] [--results DIR] [--json]
 
 The contour is a closed meander in the default machine's workspace: rows of ``--row-mm`` along x, ``--pitch-mm``
 apart, joined by semicircular turns (radius half the pitch), and a return along the left side; the number of rows
@@ -10,8 +10,9 @@ Each length is optimized by :func:`precomp.optimize.pipeline.optimize_contour` (
 above ``full_horizon_max_points``, stage 2 in windows above ``full_horizon_max_samples``) with the shipped models,
 loaded once before the first.
 Printed per length: the solve time (stage 1 + stage 2 + the limit check, wall), the optimized reference's motion
-time, their ratio and stage 1's point spacing; then the growth exponent b of solve ≈ c · length^b (least squares
-in log-log). ``--json`` prints ``{"rows": [{"length_m", "motion_s", "solve_s", "ratio", "spacing_um", ...}],
+time, their ratio and stage 1's point spacing (``--compare-beside``: also the solve time with stage 2's windows
+after stage 1 instead of beside it, measured just before, and whether the references are the same); then the
+growth exponent b of solve ≈ c · length^b (least squares in log-log). ``--json`` prints ``{"rows": [{"length_m", "motion_s", "solve_s", "ratio", "spacing_um", ...}],
 "exponent"}``; ``--results DIR`` writes ``DIR/scale.json`` (docs/results/ format).
 """
 
@@ -100,6 +101,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     machine, models = ModelBundle.load_with_machine(args.models)
     settings = default_settings()
+    sequential = settings.with_stage2(beside_stage1=False)
     tol_m = args.tol_um * 1e-6
     rows = []
     for length in args.lengths:
@@ -107,6 +109,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         problem = ContourProblem.create(contour, machine.limits, args.amax, tol_m=tol_m, rate_hz=models.rate_hz)
         n = n_points_for(contour.length, tol_m, settings.stage1)
         print(f"{contour.length:.3f} m meander, N = {n} points ...", file=sys.stderr, flush=True)
+        if args.compare_beside:  # the stages one after the other first, then beside each other
+            w0 = time.perf_counter()
+            alone = optimize_contour(problem, models, sequential)
+            alone_s = time.perf_counter() - w0
         w0 = time.perf_counter()
         result = optimize_contour(problem, models, settings)
         solve_s = time.perf_counter() - w0
@@ -121,10 +127,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "stage1_s": round(result.solve_s.get("stage1", float("nan")), 2),
             "stage2_s": round(result.solve_s.get("stage2", float("nan")), 2),
             "stage2_windows": result.phases.get("stage2_windows"),
+            "stage2_windows_beside": result.phases.get("stage2_windows_beside"),
             "predicted_l2_um": round(result.predicted.l2_m * 1e6, 3),
             "predicted_linf_um": round(result.predicted.linf_m * 1e6, 3),
             "message": result.message,
         }
+        if args.compare_beside:
+            row["solve_s_one_after_other"] = round(alone_s, 2)
+            row["beside_speedup"] = round(alone_s / solve_s, 3)
+            row["same_reference"] = bool(np.array_equal(alone.reference.r, result.reference.r))
         check = l1_l2_linf(Trajectory(result.reference.r, rate_hz=models.rate_hz), contour)  # r itself, a sanity line
         row["reference_linf_um"] = round(check.linf_m * 1e6, 1)
         rows.append(row)
@@ -148,6 +159,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--row-mm", type=float, default=80.0, help="length of the meander's rows, mm")
     ap.add_argument("--pitch-mm", type=float, default=4.0, help="distance between rows, mm (turn radius: half)")
     ap.add_argument("--models", default=None, help="model folder (default: the shipped models)")
+    ap.add_argument(
+        "--compare-beside",
+        action="store_true",
+        help="also solve each length with the stages one after the other ([stage2] beside_stage1 = false), first",
+    )
     ap.add_argument("--results", type=Path, default=None, help="write DIR/scale.json (docs/results/ format)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
@@ -165,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         command = (
             f"python scripts/bench_scale.py --lengths {','.join(f'{v:g}' for v in args.lengths)} --amax {args.amax:g} "
             f"--tol-um {args.tol_um:g} --row-mm {args.row_mm:g} --pitch-mm {args.pitch_mm:g}"
+            + (" --compare-beside" if args.compare_beside else "")
         )
         result = {
             "title": "Optimizer cost against contour length",
@@ -173,6 +190,12 @@ def main(argv: list[str] | None = None) -> int:
                 f"(stage 1 + stage 2, shipped models, a_max {args.amax:g} m/s², μ = {args.tol_um:g} µm) on the "
                 "2-core development machine; ratio = solve / motion time. Growth exponent of solve time in length: "
                 f"{out['exponent']:.3f}."
+                + (
+                    " solve_s_one_after_other: the same length solved just before with [stage2] beside_stage1 = "
+                    "false; beside_speedup = that / solve_s; same_reference: bit for bit."
+                    if args.compare_beside
+                    else ""
+                )
             ),
             "command": command,
             "commit": commit(),

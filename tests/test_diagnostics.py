@@ -40,3 +40,24 @@ def test_probe_references_have_their_event_where_they_say(load_script) -> None:
     k = int(round(t_event * probe.RATE_HZ))
     assert abs(v[k]) < 0.2 * 0.02 and v[k - 20] > 0 > v[k + 20]  # zero speed at the event, reversing
     assert abs(v[-1]) < 1e-12 and np.max(np.abs(v)) == pytest.approx(0.02, rel=0.02)
+
+
+def test_first_try_runs_one_optimized_job_with_every_seed(load_script) -> None:
+    """scripts/first_try.py: each seed's measured L∞ is what a fresh ``optimize --run --seed`` measures (the job is
+    optimized once, its runs differ only by the seed), the worst seed and the tolerance flag follow from them."""
+    from precomp.geometry import bundled_geometry, load_part
+    from precomp.ident.bundle import ModelBundle
+    from precomp.workflows.job import optimize_job
+
+    script = load_script("first_try")
+    assert script.seeds_from("0-2") == [0, 1, 2] and script.seeds_from("4,7") == [4, 7]
+    with pytest.raises(SystemExit, match="no bundled part 'nope'"):
+        script.parts_from("nope")
+    row = script.measure(str(bundled_geometry("letter_c")), 6.0, [0, 1], None)
+    machine, models = ModelBundle.load_with_machine(None)
+    part = load_part(bundled_geometry("letter_c"), limits=machine.limits)
+    fresh = optimize_job(part, machine, a_max=6.0, models=models, run=True, seed=1)
+    assert row["measured_linf_um_seeds"][1] == pytest.approx(fresh.measured.linf_m * 1e6, abs=0.01)
+    assert row["measured_linf_um_seeds"][0] != row["measured_linf_um_seeds"][1]  # the seeds do differ
+    assert row["measured_linf_um_worst"] == max(row["measured_linf_um_seeds"])
+    assert row["held_every_seed"] == (row["measured_linf_um_worst"] <= row["tol_um"])

@@ -24,6 +24,7 @@ from precomp.metrics import ContourMetrics, l1_l2_linf
 from precomp.optimize.problem import ContourProblem
 from precomp.optimize.settings import OptimizerSettings, default_settings
 from precomp.optimize.stage1 import Stage1Error, solve_stage1
+from precomp.optimize.beside import Stage2Beside
 from precomp.optimize.stage2 import Stage2Start, predict, solve_stage2
 from precomp.trajectory import Trajectory, assert_within_limits, baseline, check_limits
 
@@ -153,23 +154,29 @@ def optimize_contour(
     settings = settings if settings is not None else default_settings()
     contour, rate_hz, tol_m = problem.contour, problem.rate_hz, problem.tol_m
     notes: list[str] = []
+    anns = models.sequence_models
     t0 = time.perf_counter()
+    beside = Stage2Beside(problem, anns, settings.stage2) if Stage2Beside.wanted(settings.stage2) else None
     try:
-        s1 = solve_stage1(problem, models.lti, settings, progress=progress)
+        s1 = solve_stage1(problem, models.lti, settings, progress=progress, on_commit=None if beside is None else beside.offer)
     except Stage1Error as exc:
         if exc.result is None:
             raise
         s1 = exc.result
         notes.append(f"stage 1: {exc}")
+    except BaseException:
+        if beside is not None:
+            beside.cancel()
+        raise
     t1 = time.perf_counter()
+    ahead = beside.finish() if beside is not None else []
     start = Stage2Start.from_stage1(problem, s1)
-    anns = models.sequence_models
 
     def on_iter(iterations: int, done: int, total: int) -> None:
         if progress is not None:
             progress(f"stage 2: iteration {iterations}, window {min(done + 1, total)}/{total}")
 
-    s2 = solve_stage2(problem, anns, start, settings, progress=on_iter, lower_bound=lower_bound)
+    s2 = solve_stage2(problem, anns, start, settings, progress=on_iter, lower_bound=lower_bound, ahead=ahead)
     t2 = time.perf_counter()
     ref = Trajectory(s2.r, rate_hz=rate_hz, meta={"method": "precomp optimize", "contour": contour.name})
     remarks: list[str] = []
@@ -213,6 +220,7 @@ def optimize_contour(
             "stage2_s": t2 - t1,
             "stage2_iterations": s2.iterations,
             "stage2_windows": s2.windows,
+            "stage2_windows_beside": s2.windows_beside,
         },
         tol_m=tol_m,
         best_found=best_found,

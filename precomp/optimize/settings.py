@@ -125,6 +125,7 @@ class Stage2Settings:
     print_level: int
     torch_threads: int
     axis_threads: int
+    beside_stage1: bool
     ipopt: dict[str, Any]
     bound_margin: float
     workspace_margin_m: float

@@ -820,6 +820,7 @@ def solve_stage1(
     *,
     n_points: int | None = None,
     progress: Progress | None = None,
+    on_commit: Callable[[Committed], None] | None = None,
 ) -> Stage1Result:
     """Minimum-time trajectory of the LTI model ``lti`` (continuous A, B, C, D; SI) along the problem's contour.
 
@@ -833,7 +834,7 @@ def solve_stage1(
     cfg = _settings(settings)
     n = n_points if n_points is not None else n_points_for(float(problem.contour.length), problem.tol_m, cfg)
     if n > cfg.full_horizon_max_points:
-        return solve_stage1_receding(problem, lti, cfg, n_points=n, progress=progress)
+        return solve_stage1_receding(problem, lti, cfg, n_points=n, progress=progress, on_commit=on_commit)
     model, path, guess, scale = _setup(problem, lti, cfg, n)
     idx = np.arange(path.s.shape[0])
     guess_T = float(np.sum(guess.dtau))
@@ -883,6 +884,18 @@ def _window_guess(
     return g
 
 
+@dataclass(frozen=True)
+class Committed:
+    """The points a receding horizon has committed so far: arc length ``s`` (n,) m, time ``t`` (n,) s and model
+    input ``r`` (n, 2) m, as the final :class:`Stage1Result` holds them unless a later window backtracks;
+    ``guess_T_s`` the whole contour's duration on the kinematic time law of the initial guess, s."""
+
+    s: np.ndarray
+    t: np.ndarray
+    r: np.ndarray
+    guess_T_s: float
+
+
 @dataclass
 class _Receding:
     """The solution assembled window by window (SI arrays over all N points) and the solve effort so far."""
@@ -903,6 +916,11 @@ class _Receding:
         self.z[sl], self.r[sl] = sol["z"][:keep], sol["r"][:keep]
         self.dtau[k0 : k0 + keep - 1] = sol["dtau"][: keep - 1]
         self.v[k0 : k0 + keep - 1] = sol["v"][: keep - 1]
+
+    def committed(self, s: np.ndarray, n: int, guess_T_s: float) -> Committed:
+        """Copies of the first ``n`` points' time law and input (the time as :func:`_assemble` makes it)."""
+        t = np.concatenate([[0.0], np.cumsum(np.maximum(self.dtau[: n - 1], 0.0))])
+        return Committed(s=s[:n].copy(), t=t, r=self.r[:n].copy(), guess_T_s=guess_T_s)
 
     def boundary(self, k0: int, end_at_rest: bool) -> _Boundary:
         """How a window starting at point ``k0`` starts: at rest, or where the committed solution is."""
@@ -925,6 +943,7 @@ def solve_stage1_receding(
     *,
     n_points: int | None = None,
     progress: Progress | None = None,
+    on_commit: Callable[[Committed], None] | None = None,
 ) -> Stage1Result:
     """Stage 1 solved over windows of ``horizon_points`` points, consecutive windows sharing ``overlap_points``.
 
@@ -935,6 +954,8 @@ def solve_stage1_receding(
     A window that fails is solved again together with the previous one (from that one's start; at most
     ``max_backtracks`` times), since the state committed before may leave no feasible way on.
     Same arguments and result as :func:`solve_stage1` (``windows``: solves made; IPOPT figures summed).
+    ``on_commit`` receives the committed points after each window that does not reach the end (a backtrack may
+    still change them: a consumer checks what it read against the result).
     """
     cfg = _settings(settings)
     model, path, guess, scale = _setup(problem, lti, cfg, n_points)
@@ -972,6 +993,8 @@ def solve_stage1_receding(
         prev = (k0, sol)
         starts.append(k0)
         acc.commit(k0, keep, sol)
+        if on_commit is not None and not last and info["ipopt_success"]:
+            on_commit(acc.committed(path.s, k0 + keep, float(np.sum(guess.dtau))))
         if last or not info["ipopt_success"]:
             if not last:  # flagged: the rest is the initial guess
                 acc.z[k0 + keep :], acc.r[k0 + keep :] = guess.z[k0 + keep :], guess.r[k0 + keep :]

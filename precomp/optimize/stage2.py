@@ -94,7 +94,8 @@ class Stage2Result:
     strictly; ``improved`` when it beats the initial guess (otherwise r is the initial guess).
     ``status``: "solved" (IPOPT converged in every window), "stalled" (stopped when the best iterate
     stopped improving, see ``stall_*`` in optimize.toml) or "not converged: <IPOPT status>" (iteration
-    or time limit; the best iterate is still kept). ``window_status`` has IPOPT's status per window.
+    or time limit; the best iterate is still kept). ``window_status`` has IPOPT's status per window;
+    ``windows_beside`` how many of the windows were solved beside stage 1 (:mod:`precomp.optimize.beside`).
     """
 
     r: np.ndarray
@@ -115,6 +116,7 @@ class Stage2Result:
     iterations: int = 0
     windows: int = 1
     window_status: list[str] = field(default_factory=list)
+    windows_beside: int = 0
 
     def l2_m(self) -> float:
         """RMS of the predicted deviation, m (the paper's eq. 11b)."""
@@ -941,10 +943,24 @@ class Stage2Start:
     @classmethod
     def from_stage1(cls, problem: ContourProblem, s1: Any) -> Stage2Start:
         """Stage 1's time law resampled at the problem's rate: target and tangent along the contour, r⁰ its input."""
+        t, _ = resample(s1, problem.contour, problem.rate_hz)
+        return cls._along(problem, t, s1)
+
+    @classmethod
+    def from_committed(cls, problem: ContourProblem, committed: Any, samples: int) -> Stage2Start:
+        """The first ``samples`` samples of :meth:`from_stage1`, from the points a receding stage 1 has committed
+        (``committed.s``, ``.t``, ``.r``); they must reach the last sample's time."""
+        t = np.arange(samples) / problem.rate_hz
+        if t[-1] > committed.t[-1]:
+            raise PrecompError(f"stage 2: {samples} samples need {t[-1]:.4f} s, stage 1 has {committed.t[-1]:.4f} s")
+        return cls._along(problem, t, committed)
+
+    @classmethod
+    def _along(cls, problem: ContourProblem, t: np.ndarray, law: Any) -> Stage2Start:
+        """Target, r⁰ and tangent at times ``t`` (s) of a time law ``law`` (``s``, ``t``, ``r`` at its points)."""
         contour = problem.contour
-        t, s = resample(s1, contour, problem.rate_hz)
-        s = np.minimum(s, contour.length)
-        r0 = np.column_stack([np.interp(t, s1.t, s1.r[:, a]) for a in range(2)])
+        s = np.minimum(np.interp(t, law.t, law.s), contour.length)
+        r0 = np.column_stack([np.interp(t, law.t, law.r[:, a]) for a in range(2)])
         return cls(contour.at(s), r0, contour.tangent_angle(s))
 
 
@@ -963,6 +979,7 @@ def solve_stage2(
     *,
     progress: Callable[[int, int, int], None] | None = None,
     lower_bound: bool = False,
+    ahead: Sequence[WindowResult] = (),
 ) -> Stage2Result:
     """Refine the reference so that the models' outputs track the target, eq. (10).
 
@@ -971,17 +988,27 @@ def solve_stage2(
     a_max / v_max per axis and aimed within ``aim_band_fraction`` · μ; r itself respects the machine's
     limits (checked with :func:`check_limits` at the end). ``progress(iterations, windows_done,
     windows_total)`` is called after every IPOPT iteration. ``lower_bound``: also solve the output-only QP
-    (:mod:`precomp.optimize.qp`, a diagnostic) for ``Stage2Result.lower_bound``.
+    (:mod:`precomp.optimize.qp`, a diagnostic) for ``Stage2Result.lower_bound``. ``ahead``: the first windows
+    already solved beside stage 1 (:mod:`precomp.optimize.beside`), each used where it read this start.
     """
     t_start = time.perf_counter()
     cfg = _settings(settings)
     if not isinstance(start, Stage2Start):
         start = Stage2Start.from_stage1(problem, start)
+    pb = problem_of(problem, models, start, cfg)
+    with torch_threads(cfg.torch_threads):
+        return _solve(pb, start, problem.contour, progress, lower_bound, t_start, ahead)
+
+
+def problem_of(
+    problem: ContourProblem, models: Sequence[SequenceModel], start: Stage2Start, cfg: Stage2Settings
+) -> _Problem:
+    """Stage 2's problem over the start's samples: the target's frames, the band aimed within, the bounds."""
     if len(models) != 2:
         raise PrecompError(f"stage 2: expected two axis models (x, y), got {len(models)}")
     keep = 1.0 - cfg.bound_margin
     tol = np.full(start.target.shape[0], problem.tol_m * cfg.aim_band_fraction)
-    pb = _Problem(
+    return _Problem(
         tuple(models),  # type: ignore[arg-type]
         start.target,
         normals(start.alpha),
@@ -993,12 +1020,10 @@ def solve_stage2(
         problem.rate_hz,
         cfg,
     )
-    with _torch_threads(cfg.torch_threads):
-        return _solve(pb, start.r0, problem.contour, progress, lower_bound, t_start)
 
 
 @contextmanager
-def _torch_threads(n: int) -> Iterator[None]:
+def torch_threads(n: int) -> Iterator[None]:
     """Run torch (if it is loaded) on ``n`` threads meanwhile: the models' small batches lose with more."""
     torch = sys.modules.get("torch")
     if torch is None or n <= 0:
@@ -1039,47 +1064,102 @@ def _lower_bound(pb: _Problem, gamma0: np.ndarray) -> float:
         return math.nan
 
 
+def window_reach(cfg: Stage2Settings) -> int:
+    """Samples after a window's end that it reads: the two r must join, and the end samples' rows (held by a
+    window only where the trajectory ends within this many samples after it)."""
+    return max(2, cfg.end_samples)
+
+
+def window_span(e: int, m: int, cfg: Stage2Settings) -> int:
+    """Samples [0, span) of an ``m``-sample start that the window ending at ``e`` reads."""
+    return min(m, e + window_reach(cfg))
+
+
+@dataclass(frozen=True)
+class WindowResult:
+    """One window [s, e) solved: its r (e − s, 2) m, status and iterations, and the start's first ``span``
+    samples it read (so that it is used only where the whole problem's start agrees)."""
+
+    s: int
+    e: int
+    span: int
+    r: np.ndarray
+    status: str
+    iterations: int
+    start: Stage2Start
+
+    def read(self, start: Stage2Start, s: int, e: int, span: int) -> bool:
+        """Whether this result is the window [s, e) of ``start`` (the same samples read, bit for bit)."""
+        if (self.s, self.e, self.span) != (s, e, span) or start.target.shape[0] < span:
+            return False
+        mine, theirs = self.start, start
+        return all(
+            np.array_equal(getattr(mine, k), getattr(theirs, k)[:span]) for k in ("target", "r0", "alpha")
+        )
+
+
+def solve_window(
+    pb: _Problem, r: np.ndarray, s: int, e: int, on_iter: Callable[[], None] | None
+) -> tuple[np.ndarray, str, int]:
+    """(r[s:e] solved, status, iterations) of the window [s, e) with r[:s] fixed and r after it the warm start;
+    the models' outputs over the window's span only, so that a window solved beside stage 1 (on a shorter
+    start) gets the same numbers."""
+    gamma = predict(pb.models, r[: window_span(e, pb.M, pb.cfg)])
+    return _WindowNLP(pb, r, gamma, s, e).setup().solve(on_iter)
+
+
 def _solve_windows(
-    pb: _Problem, r_init: np.ndarray, progress: Callable[[int, int, int], None] | None
-) -> tuple[np.ndarray, list[str], int, int]:
-    """Each window's NLP built and solved in turn (receding horizon); (r, statuses, iterations, windows)."""
+    pb: _Problem,
+    start: Stage2Start,
+    progress: Callable[[int, int, int], None] | None,
+    ahead: Sequence[WindowResult] = (),
+) -> tuple[np.ndarray, list[str], int, int, int]:
+    """Each window's NLP built and solved in turn (receding horizon); (r, statuses, iterations, windows,
+    windows taken from ``ahead``: its leading windows that read this start, as they are)."""
     wins = windows(pb.M, pb.cfg)
-    r, gamma = r_init.copy(), predict(pb.models, r_init)
+    r = start.r0.copy()
     statuses: list[str] = []
-    count = {"iterations": 0, "done": 0}
+    count = {"iterations": 0, "done": 0, "ahead": 0}
 
     def on_iter() -> None:
         count["iterations"] += 1
         if progress is not None:
             progress(count["iterations"], count["done"], len(wins))
 
-    for s, e, _commit in wins:  # r[commit:e] stays as the next window's warm start
-        r_win, status, _ = _WindowNLP(pb, r, gamma, s, e).setup().solve(on_iter)
-        r[s:e] = r_win
+    for k, (s, e, _commit) in enumerate(wins):  # r[commit:e] stays as the next window's warm start
+        done = ahead[k] if k == count["done"] and k < len(ahead) else None
+        if done is not None and done.read(start, s, e, window_span(e, pb.M, pb.cfg)):
+            r[s:e], status = done.r, done.status
+            count["iterations"] += done.iterations
+            count["ahead"] += 1
+        else:
+            ahead = ()  # a window solved anew: those after it read another warm start
+            r[s:e], status, _ = solve_window(pb, r, s, e, on_iter)
         statuses.append(status)
-        gamma = predict(pb.models, r)  # outputs before the next window are now fixed
         count["done"] += 1
         if progress is not None:
             progress(count["iterations"], count["done"], len(wins))
-    return r, statuses, count["iterations"], len(wins)
+    return r, statuses, count["iterations"], len(wins), count["ahead"]
 
 
 def _solve(
     pb: _Problem,
-    r_init: np.ndarray,
+    start: Stage2Start,
     contour: Any,
     progress: Callable[[int, int, int], None] | None,
     lower_bound: bool,
     t_start: float,
+    ahead: Sequence[WindowResult] = (),
 ) -> Stage2Result:
     """solve_stage2 once the problem is assembled: windows, then the never-worse-than-the-start promise."""
     cfg, tgt, tol, rate_hz, limits = pb.cfg, pb.target, pb.tol, pb.rate_hz, pb.limits
+    r_init = start.r0
     penalty_m = cfg.penalty_per_um / UM
     gamma0 = predict(pb.models, r_init)
     cost0, slack0 = penalised(gamma0, tgt, pb.normal, tol, cfg.end_samples)
     obj0 = cost0 + penalty_m * slack0
     lb = _lower_bound(pb, gamma0) if lower_bound else math.nan
-    r, statuses, iters_total, n_windows = _solve_windows(pb, r_init, progress)
+    r, statuses, iters_total, n_windows, n_ahead = _solve_windows(pb, start, progress, ahead)
     gamma = predict(pb.models, r)
     cost1, slack1 = penalised(gamma, tgt, pb.normal, tol, cfg.end_samples)
     obj1 = cost1 + penalty_m * slack1
@@ -1115,4 +1195,5 @@ def _solve(
         iterations=iters_total,
         windows=n_windows,
         window_status=statuses,
+        windows_beside=n_ahead,
     )
