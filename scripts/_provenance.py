@@ -1,9 +1,12 @@
-"""Where a script's results came from: the checkout's commit, for the ``"commit"`` field of docs/results files."""
+"""Where a script's results came from (the checkout's commit, for the ``"commit"`` field of docs/results files), and
+writing such a file."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -20,3 +23,13 @@ def commit() -> str | None:
     if head.returncode != 0:
         return None
     return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+
+
+def write_results(folder: Path, name: str, result: dict[str, Any]) -> Path:
+    """Write ``result`` as ``folder/name`` (docs/results/ format, rendered by render_results.py) through a temporary
+    file, so that a crash never leaves half a file there; returns the path."""
+    path = Path(folder) / name
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(result, indent=1, ensure_ascii=False) + "\n")
+    tmp.replace(path)
+    return path

@@ -12,8 +12,9 @@ loaded once before the first.
 Printed per length: the solve time (stage 1 + stage 2 + the limit check, wall), the optimized reference's motion
 time, their ratio and stage 1's point spacing (``--compare-beside``: also the solve time with stage 2's windows
 after stage 1 instead of beside it, measured just before, and whether the references are the same); then the
-growth exponent b of solve ≈ c · length^b (least squares in log-log). ``--json`` prints ``{"rows": [{"length_m", "motion_s", "solve_s", "ratio", "spacing_um", ...}],
-"exponent"}``; ``--results DIR`` writes ``DIR/scale.json`` (docs/results/ format).
+growth exponent b of solve ≈ c · length^b (least squares in log-log). ``--json`` prints ``{"rows": [{"length_m",
+"motion_s", "solve_s", "ratio", "spacing_um", ...}], "exponent"}``; ``--results DIR`` writes ``DIR/scale.json``
+(docs/results/ format).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the scripts' own helpers
 
 import numpy as np  # noqa: E402
-from _provenance import commit  # noqa: E402
+from _provenance import commit, write_results  # noqa: E402
 
 
 def meander(length_m: float, row_m: float, pitch_m: float, step_m: float = 2e-4) -> np.ndarray:
@@ -201,10 +202,7 @@ def main(argv: list[str] | None = None) -> int:
             "commit": commit(),
             "records": out["rows"],
         }
-        path = args.results / "scale.json"
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(result, indent=1, ensure_ascii=False) + "\n")
-        tmp.replace(path)
+        write_results(args.results, "scale.json", result)
     if args.json:
         print(json.dumps(out))
     return 0

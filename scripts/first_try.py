@@ -27,7 +27,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the scripts' own helpers
 
 import numpy as np  # noqa: E402
-from _provenance import commit  # noqa: E402
+from _provenance import commit, write_results  # noqa: E402
 
 LINF_GAIN_PCT = 75.0  # issue 20: L∞ improvement at a_max 1 of the first try
 
@@ -50,7 +50,8 @@ def parts_from(text: str) -> list[str]:
     for name in text.split(","):
         path = name if name.lower().endswith(".svg") else bundled_geometry(name)
         if path is None:
-            raise SystemExit(f"first_try.py: error: no bundled part {name!r} (bundled: {', '.join(bundled_geometries())})")
+            known = ", ".join(bundled_geometries())
+            raise SystemExit(f"first_try.py: error: no bundled part {name!r} (bundled: {known})")
         out.append(str(path))
     return out
 
@@ -135,10 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         "records": rows,
     }
     if args.results is not None:
-        path = args.results / "first_try.json"
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(result, indent=1, ensure_ascii=False) + "\n")
-        tmp.replace(path)
+        write_results(args.results, "first_try.json", result)
     if args.json:
         print(json.dumps(result, ensure_ascii=False))
     return 0

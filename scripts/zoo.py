@@ -23,7 +23,7 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the scripts' own helpers
 
-from _provenance import commit  # noqa: E402
+from _provenance import commit, write_results  # noqa: E402
 
 ZOO = ("xy_heavy_gantry", "xy_light_fast", "xy_friction_cable")
 
@@ -122,10 +122,7 @@ def main() -> None:
         "records": rows,
     }
     if args.results is not None:
-        path = args.results / "zoo.json"
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(result, indent=1) + "\n")
-        tmp.replace(path)
+        write_results(args.results, "zoo.json", result)
     if args.json:
         print(json.dumps(result))
 

@@ -21,10 +21,10 @@ from precomp.errors import PrecompError
 from precomp.geometry import Contour, Part
 from precomp.ident.bundle import ModelBundle
 from precomp.metrics import ContourMetrics, l1_l2_linf
+from precomp.optimize.beside import Stage2Beside
 from precomp.optimize.problem import ContourProblem
 from precomp.optimize.settings import OptimizerSettings, default_settings
 from precomp.optimize.stage1 import Stage1Error, solve_stage1
-from precomp.optimize.beside import Stage2Beside
 from precomp.optimize.stage2 import Stage2Start, predict, solve_stage2
 from precomp.trajectory import Trajectory, assert_within_limits, baseline, check_limits
 
@@ -140,6 +140,24 @@ def baseline_if_predicted_better(
     return Trajectory(plain.r, rate_hz=ref.rate_hz, meta=meta), metrics
 
 
+def _stage1(
+    problem: ContourProblem,
+    models: ModelBundle,
+    settings: OptimizerSettings,
+    progress: Progress | None,
+    notes: list[str],
+    on_commit: Callable[[Any], None] | None,
+) -> Any:
+    """Stage 1's result; where it failed with a best-found trajectory, that one, and the failure in ``notes``."""
+    try:
+        return solve_stage1(problem, models.lti, settings, progress=progress, on_commit=on_commit)
+    except Stage1Error as exc:
+        if exc.result is None:
+            raise
+        notes.append(f"stage 1: {exc}")
+        return exc.result
+
+
 def optimize_contour(
     problem: ContourProblem,
     models: ModelBundle,
@@ -158,12 +176,7 @@ def optimize_contour(
     t0 = time.perf_counter()
     beside = Stage2Beside(problem, anns, settings.stage2) if Stage2Beside.wanted(settings.stage2) else None
     try:
-        s1 = solve_stage1(problem, models.lti, settings, progress=progress, on_commit=None if beside is None else beside.offer)
-    except Stage1Error as exc:
-        if exc.result is None:
-            raise
-        s1 = exc.result
-        notes.append(f"stage 1: {exc}")
+        s1 = _stage1(problem, models, settings, progress, notes, None if beside is None else beside.offer)
     except BaseException:
         if beside is not None:
             beside.cancel()

@@ -1093,9 +1093,7 @@ class WindowResult:
         if (self.s, self.e, self.span) != (s, e, span) or start.target.shape[0] < span:
             return False
         mine, theirs = self.start, start
-        return all(
-            np.array_equal(getattr(mine, k), getattr(theirs, k)[:span]) for k in ("target", "r0", "alpha")
-        )
+        return all(np.array_equal(getattr(mine, k), getattr(theirs, k)[:span]) for k in ("target", "r0", "alpha"))
 
 
 def solve_window(
@@ -1127,7 +1125,7 @@ def _solve_windows(
             progress(count["iterations"], count["done"], len(wins))
 
     for k, (s, e, _commit) in enumerate(wins):  # r[commit:e] stays as the next window's warm start
-        done = ahead[k] if k == count["done"] and k < len(ahead) else None
+        done = ahead[k] if k < len(ahead) else None
         if done is not None and done.read(start, s, e, window_span(e, pb.M, pb.cfg)):
             r[s:e], status = done.r, done.status
             count["iterations"] += done.iterations

@@ -43,7 +43,9 @@ def test_a_window_is_taken_only_where_it_read_the_same_start() -> None:
     rng = np.random.default_rng(0)
     target = np.cumsum(rng.normal(0, 1e-5, (50, 2)), axis=0)
     start = Stage2Start(target, target + 1e-6, np.zeros(50))
-    done = WindowResult(0, 20, 22, np.zeros((20, 2)), "Solve_Succeeded", 3, Stage2Start(target[:22], target[:22] + 1e-6, np.zeros(22)))
+    done = WindowResult(
+        0, 20, 22, np.zeros((20, 2)), "Solve_Succeeded", 3, Stage2Start(target[:22], target[:22] + 1e-6, np.zeros(22))
+    )
     assert done.read(start, 0, 20, 22)
     assert not done.read(start, 0, 20, 21) and not done.read(start, 10, 30, 32)
     moved = target.copy()
