@@ -25,6 +25,11 @@ def commit() -> str | None:
     return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
 
 
+def results(title: str, description: str, command: str, records: list[dict[str, Any]]) -> dict[str, Any]:
+    """A docs/results file's object for ``records`` made by ``command`` on this checkout's commit."""
+    return {"title": title, "description": description, "command": command, "commit": commit(), "records": records}
+
+
 def write_results(folder: Path, name: str, result: dict[str, Any]) -> Path:
     """Write ``result`` as ``folder/name`` (docs/results/ format, rendered by render_results.py) through a temporary
     file, so that a crash never leaves half a file there; returns the path."""

@@ -31,7 +31,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the scripts' own helpers
 
 import numpy as np  # noqa: E402
-from _provenance import commit, write_results  # noqa: E402
+from _provenance import results, write_results  # noqa: E402
 
 
 def meander(length_m: float, row_m: float, pitch_m: float, step_m: float = 2e-4) -> np.ndarray:
@@ -184,9 +184,9 @@ def main(argv: list[str] | None = None) -> int:
             f"--tol-um {args.tol_um:g} --row-mm {args.row_mm:g} --pitch-mm {args.pitch_mm:g}"
             + (" --compare-beside" if args.compare_beside else "")
         )
-        result = {
-            "title": "Optimizer cost against contour length",
-            "description": (
+        result = results(
+            "Optimizer cost against contour length",
+            (
                 f"A closed meander (rows {args.row_mm:g} mm, pitch {args.pitch_mm:g} mm) optimized end to end "
                 f"(stage 1 + stage 2, shipped models, a_max {args.amax:g} m/s², μ = {args.tol_um:g} µm) on the "
                 "2-core development machine; ratio = solve / motion time. Growth exponent of solve time in length: "
@@ -198,10 +198,9 @@ def main(argv: list[str] | None = None) -> int:
                     else ""
                 )
             ),
-            "command": command,
-            "commit": commit(),
-            "records": out["rows"],
-        }
+            command,
+            out["rows"],
+        )
         write_results(args.results, "scale.json", result)
     if args.json:
         print(json.dumps(out))

@@ -27,7 +27,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the scripts' own helpers
 
 import numpy as np  # noqa: E402
-from _provenance import commit, write_results  # noqa: E402
+from _provenance import results, write_results  # noqa: E402
 
 LINF_GAIN_PCT = 75.0  # issue 20: L∞ improvement at a_max 1 of the first try
 
@@ -122,19 +122,18 @@ def main(argv: list[str] | None = None) -> int:
             )
     command = f"python scripts/first_try.py --parts {args.parts} --amax {args.amax} --seeds {args.seeds}"
     met = sum(r["criteria_met"] for r in rows)
-    result = {
-        "title": "The first try: the tolerance on every seed, the gain over the same-time baseline",
-        "description": (
+    result = results(
+        "The first try: the tolerance on every seed, the gain over the same-time baseline",
+        (
             f"Each part optimized once per a_max (shipped models), the program and its same-time baseline job run "
             f"on the default simulated machine with seeds {args.seeds}; L∞ of the worst seed against μ, "
             f"improvement the mean over the seeds (L1 / L2 / L∞ %). criteria_met: measured L∞ ≤ μ on every seed "
             f"and, at a_max 1, L∞ improved ≥ {LINF_GAIN_PCT:g} % (issue 20). Met in {met} of {len(rows)} cells. "
             "Measured on the 2-core development machine."
         ),
-        "command": command,
-        "commit": commit(),
-        "records": rows,
-    }
+        command,
+        rows,
+    )
     if args.results is not None:
         write_results(args.results, "first_try.json", result)
     if args.json:

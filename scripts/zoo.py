@@ -23,7 +23,7 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the scripts' own helpers
 
-from _provenance import commit, write_results  # noqa: E402
+from _provenance import results, write_results  # noqa: E402
 
 ZOO = ("xy_heavy_gantry", "xy_light_fast", "xy_friction_cable")
 
@@ -109,18 +109,17 @@ def main() -> None:
         f"python scripts/zoo.py --machines {args.machines} --minutes {args.minutes:g} --budget-min "
         f"{args.budget_min:g} --parts {args.parts} --amax {args.amax} --workers {args.workers}"
     )
-    result = {
-        "title": "precomp on machines it was not tuned on (the zoo)",
-        "description": (
+    result = results(
+        "precomp on machines it was not tuned on (the zoo)",
+        (
             f"Each machine learned with precomp learn ({args.minutes:g} min of data, {args.budget_min:g} min training "
             "budget), then each part optimized and run with its same-time baseline (seed 0). Improvement in % of "
             "L1 / L2 / L∞; the ANN's std (x / y, µm) on the a_max 1 part baselines and on its validation split. "
             "criteria_met: L2 ≥ 70 %, L∞ ≥ 65 %, measured L∞ within the tolerance (20 µm)."
         ),
-        "command": command,
-        "commit": commit(),
-        "records": rows,
-    }
+        command,
+        rows,
+    )
     if args.results is not None:
         write_results(args.results, "zoo.json", result)
     if args.json:
