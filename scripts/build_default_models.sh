@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Rebuild the shipped default models for the default simulated stage from nothing, reproducibly:
-# collect -> identify -> train. Same seed, same data, same models (CPU, one torch thread per axis).
+# collect -> identify -> train three networks per axis (seeds SEED, SEED+1, SEED+2; the optimizer uses their mean).
+# Same seed, same data, same models (CPU, one torch thread per axis).
 #   scripts/build_default_models.sh [MODELS_DIR] [DATA_DIR]
-# Takes about 27 minutes on 2 cores (collect 2.5 min, identify 1.5 min, the two axes trained in parallel 22 min,
-# validation 1 min).
+# Takes about 1 h 10 min on 2 cores (collect 1.5-2.5 min, identify 1.5 min, each member's two axes trained in
+# parallel 17-22 min, validation 1 min).
 set -euo pipefail
 models=${1:-models}
 data=${2:-data/default}
@@ -12,5 +13,5 @@ export OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 
 precomp collect -o "$data" --minutes 300 --seed "$seed" --workers 2
 precomp identify "$data" -o "$models/lti.json" --order 4
-precomp train "$data" -o "$models" --seed "$seed" --threads 1 --workers 2
+precomp train "$data" -o "$models" --seed "$seed" --threads 1 --workers 2 --members 3
 precomp validate-models --models "$models" --data "$data"

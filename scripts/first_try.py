@@ -1,7 +1,7 @@
 """The first try across parts and machine seeds: is the tolerance held on every run, and how much is gained?
 
 Usage: python scripts/first_try.py [--parts all|NAME,...|FILE.svg,...] [--amax 1,3] [--seeds 0-5]
-       [--models DIR] [--results DIR] [--json]
+       [--models DIR] [--results DIR [--results-name first_try.json]] [--json]
 
 Each part (bundled names, ``all`` = every bundled part, or SVG files: parts nobody tuned precomp on) is optimized
 once per a_max with the shipped models (``precomp optimize``'s job: every contour, svg order), then the program and
@@ -105,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default="0-5", help="machine seeds: a range A-B or a comma list")
     ap.add_argument("--models", default=None, help="model folder (default: the shipped models)")
     ap.add_argument("--results", type=Path, default=None, help="write DIR/first_try.json (docs/results/ format)")
+    ap.add_argument("--results-name", default="first_try.json", help="the file's name in DIR (default first_try.json)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     seeds, amax = seeds_from(args.seeds), [float(a) for a in args.amax.split(",")]
@@ -121,11 +122,14 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
     command = f"python scripts/first_try.py --parts {args.parts} --amax {args.amax} --seeds {args.seeds}"
+    if args.models:
+        command += f" --models {args.models}"
+    models = f"models {args.models}" if args.models else "shipped models"
     met = sum(r["criteria_met"] for r in rows)
     result = results(
         "The first try: the tolerance on every seed, the gain over the same-time baseline",
         (
-            f"Each part optimized once per a_max (shipped models), the program and its same-time baseline job run "
+            f"Each part optimized once per a_max ({models}), the program and its same-time baseline job run "
             f"on the default simulated machine with seeds {args.seeds}; L∞ of the worst seed against μ, "
             f"improvement the mean over the seeds (L1 / L2 / L∞ %). criteria_met: measured L∞ ≤ μ on every seed "
             f"and, at a_max 1, L∞ improved ≥ {LINF_GAIN_PCT:g} % (issue 20). Met in {met} of {len(rows)} cells. "
@@ -135,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         rows,
     )
     if args.results is not None:
-        write_results(args.results, "first_try.json", result)
+        write_results(args.results, args.results_name, result)
     if args.json:
         print(json.dumps(result, ensure_ascii=False))
     return 0

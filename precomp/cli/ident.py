@@ -169,6 +169,12 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
         metavar="DIR",
         help="models already trained on DATA that stand for generation 1 (with --generations >= 2)",
     )
+    p.add_argument(
+        "--members",
+        type=int,
+        default=1,
+        help="models per axis, from seeds SEED, SEED+1, ...: the optimizer uses their mean (default 1)",
+    )
     p.add_argument("--json", action="store_true", help="print the metadata as one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_train)
@@ -207,6 +213,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         workers=args.workers,
         initial_models=args.initial_models,
+        members=args.members,
         **options,
     )
     if args.json:
@@ -223,6 +230,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         shown = ", ".join(f"{p * 1e3:g}" for p in per["position_m"]) or "none"
         ripple = ", ".join(f"{p * 1e3:g}" for p in per["force_m"]) or "none"
         print(f"     periodic features: position {shown} mm, force ripple {ripple} mm ({per['from']})")
+        for m in a.get("members", []):
+            std = m["validation"]["std_um"]
+            print(f"     member {m['file']} (seed {m['seed']}): validation error std {std:.2f} um")
     return 0
 
 
@@ -236,6 +246,7 @@ def _check_train(args: argparse.Namespace) -> None:
     check.seed(args.seed)
     check.workers(args.workers)
     check.at_least(args.generations, 1, "--generations")
+    check.at_least(args.members, 1, "--members")
     if args.axes is not None and not [a for a in args.axes.split(",") if a.strip()]:
         raise PrecompError(f"--axes: expected comma-separated axis names (e.g. x,y), got {args.axes!r}")
     if args.initial_models is not None and not args.initial_models.is_dir():

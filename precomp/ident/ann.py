@@ -51,7 +51,7 @@ from precomp import _config
 from precomp._files import atomic_write
 from precomp._workers import worker_pool
 from precomp.errors import PrecompError
-from precomp.ident.io import check_machine, machine_of_runs, model_metadata, write_metadata
+from precomp.ident.io import check_machine, machine_of_runs, model_metadata, read_metadata, write_metadata
 from precomp.ident.periods import estimate_periods
 from precomp.logs import read_run
 from precomp.machine import setpoints
@@ -1225,5 +1225,40 @@ def save_models(
         "config": first.config(),
         "axes": per_axis,
     }
+    write_metadata(out / "metadata.json", meta)
+    return meta
+
+
+def member_file(axis: str, k: int) -> str:
+    """File name of an axis's ensemble member ``k`` (0 is ``ann_<axis>.pt``, the folder's own model)."""
+    return f"ann_{axis}.pt" if k == 0 else f"ann_{axis}_{k}.pt"
+
+
+def save_members(
+    members: dict[str, Sequence[AxisModel]], out_dir: str | os.PathLike, data: Sequence[Path]
+) -> dict[str, Any]:
+    """Add ensemble members to a model folder that :func:`save_models` wrote: ``ann_<axis>_<k>.pt`` (k = 1, 2, …)
+    and their checksums, seeds, data-set hashes and validation errors under ``metadata.json``'s
+    ``axes.<axis>.members``.
+
+    ``data``: the runs the members were trained on (their hash is recorded, as :func:`save_models` does for the
+    folder's own models). Each file is written under a temporary name and renamed, ``metadata.json`` last, so that
+    a crash leaves the folder as it was.
+    """
+    out = Path(out_dir)
+    meta = read_metadata(out / "metadata.json")
+    first = next(iter(next(iter(members.values()))))
+    machine = {k: first.meta.get(k) for k in ("machine", "preset_hash", "machine_file")}
+    common = model_metadata(machine, data)
+    for axis, models in members.items():
+        if axis not in meta.get("axes", {}):
+            raise PrecompError(f"{out / 'metadata.json'}: no model of axis {axis!r} to add members to")
+        listed = []
+        for k, model in enumerate(models, start=1):
+            model.meta.update(common, axis=axis)
+            checksum = model.save(out / member_file(axis, k))
+            entry = {"file": member_file(axis, k), "checksum": checksum, "seed": model.seed}
+            listed.append({**entry, "dataset_hash": common["dataset_hash"], "validation": model.validation_})
+        meta["axes"][axis]["members"] = listed
     write_metadata(out / "metadata.json", meta)
     return meta

@@ -15,6 +15,7 @@ import numpy as np
 
 from precomp.errors import PrecompError
 from precomp.ident.ann import AxisModel, state_checksum
+from precomp.ident.ensemble import EnsembleAxisModel
 from precomp.ident.io import (
     check_machine,
     default_models_dir,
@@ -32,12 +33,13 @@ MODEL_FILES = "lti.json, ann_<axis>.pt, metadata.json"
 @dataclass(frozen=True, eq=False)
 class ModelBundle:
     """The models of one machine. ``axes`` in order; ``ann[axis]`` the axis's sequence model (an
-    :class:`~precomp.ident.ann.AxisModel`, a causal model of the next position from past references);
+    :class:`~precomp.ident.ann.AxisModel`, a causal model of the next position from past references, or the mean of
+    several, an :class:`~precomp.ident.ensemble.EnsembleAxisModel`, where ``metadata.json`` lists members);
     ``rate_hz`` the reference rate they were made at (Hz); ``machine`` and ``machine_hash`` the machine
     (preset name and hash) they were made for; ``folder`` where they were read from."""
 
     lti: LTIModel | None
-    ann: dict[str, AxisModel]
+    ann: dict[str, AxisModel | EnsembleAxisModel]
     axes: tuple[str, ...]
     rate_hz: float
     machine: str
@@ -58,8 +60,7 @@ class ModelBundle:
         if require_lti and not has_lti:
             raise PrecompError(f"{folder}: no lti.json (stage 1 needs the LTI model)")
         axes = tuple(machine.axes)
-        checksums = recorded_checksums(folder, axes)
-        ann = {a: AxisModel.load(folder / f"ann_{a}.pt", machine=machine, axis=a, checksum=checksums[a]) for a in axes}
+        ann = {a: _axis_model(folder, a, machine) for a in axes}
         lti = LTIModel.load(folder / "lti.json") if has_lti else None
         if lti is not None:
             try:
@@ -101,7 +102,7 @@ class ModelBundle:
         return chosen, cls.load(folder, chosen, require_lti)
 
     @property
-    def sequence_models(self) -> tuple[AxisModel, ...]:
+    def sequence_models(self) -> tuple[AxisModel | EnsembleAxisModel, ...]:
         """The axis models in axis order (stage 2's ``models``)."""
         return tuple(self.ann[a] for a in self.axes)
 
@@ -111,6 +112,28 @@ class ModelBundle:
         if self.lti is not None:
             out["lti"] = self.lti.simulate(reference, rate_hz=self.rate_hz)
         return out
+
+
+def _axis_model(folder: Path, axis: str, machine: Any) -> AxisModel | EnsembleAxisModel:
+    """``ann_<axis>.pt``, or the ensemble of it and the members ``metadata.json`` lists, each checked against its
+    recorded checksum and ``machine``."""
+    first = AxisModel.load(
+        folder / f"ann_{axis}.pt", machine=machine, axis=axis, checksum=recorded_checksums(folder, (axis,))[axis]
+    )
+    members = read_metadata(folder / "metadata.json")["axes"][axis].get("members", [])
+    if not members:
+        return first
+    if not isinstance(members, list) or not all(
+        isinstance(m, dict) and isinstance(m.get("file"), str) and isinstance(m.get("checksum"), str) for m in members
+    ):
+        raise PrecompError(f"{folder / 'metadata.json'}: axis {axis}'s members must each name a file and a checksum")
+    rest = []
+    for m in members:
+        path = folder / m["file"]
+        if path.parent != folder or not path.name.startswith(f"ann_{axis}_"):
+            raise PrecompError(f"{folder / 'metadata.json'}: member {m['file']!r} is not an ann_{axis}_<k>.pt here")
+        rest.append(AxisModel.load(path, machine=machine, axis=axis, checksum=m["checksum"]))
+    return EnsembleAxisModel([first, *rest])
 
 
 def recorded_checksums(folder: Path, axes: tuple[str, ...]) -> dict[str, str]:

@@ -21,7 +21,7 @@ from precomp import _config, excite
 from precomp._workers import worker_pool
 from precomp.errors import PrecompError
 from precomp.geometry import Contour
-from precomp.ident.ann import load_defaults, read_runs, save_models, train_models
+from precomp.ident.ann import load_defaults, read_runs, save_members, save_models, train_models
 from precomp.ident.bundle import ModelBundle
 from precomp.ident.io import expand_data_paths, machine_info, machine_of_runs
 from precomp.logs import write_run
@@ -145,6 +145,7 @@ def train(
     progress: bool = True,
     workers: int = 1,
     initial_models: str | os.PathLike | None = None,
+    members: int = 1,
     **options: Any,
 ) -> dict[str, Any]:
     """``precomp train``: per-axis models from MCAP runs (files or folders) into ``out_dir``; returns the metadata.
@@ -154,8 +155,11 @@ def train(
     default: the one recorded in the runs) and added to the data of generation g + 1; the models of the last
     generation are the result. ``initial_models``: a model folder (with ``lti.json``) that stands for
     generation 1, already trained on ``data``, so that only the later generations are trained.
-    ``workers`` > 1 also trains the axes in parallel.
+    ``workers`` > 1 also trains the axes in parallel. ``members`` K > 1: K − 1 more models per axis from the next
+    seeds on the last generation's data, written as its ensemble members (:func:`precomp.ident.ann.save_members`).
     """
+    if members < 1:
+        raise PrecompError(f"ensemble members must be at least 1, got {members}", option="members")
     if generations < 1:
         raise PrecompError(f"training generations must be at least 1, got {generations}", option="generations")
     if initial_models is not None and generations < 2:
@@ -186,4 +190,8 @@ def train(
             seed = int(options.get("seed", load_defaults().training.seed))
             gen_dir = out / f"generation_{gen}"
             paths = paths + optimize_and_collect(models_dir, gen_dir, machine, gen, seed, progress, workers=workers)
+    if members > 1:
+        seed = int(options.pop("seed", load_defaults().training.seed))
+        extra = [train_models(runs, axes, progress, workers, seed=seed + k, **options) for k in range(1, members)]
+        meta = save_members({a: [m[a] for m in extra] for a in extra[0]}, out, paths)
     return meta

@@ -405,6 +405,34 @@ def test_cli_train_writes_models_and_metadata(tmp_path, capsys):
     assert model.meta["dataset_hash"] == md["dataset_hash"]
 
 
+def test_cli_train_members_writes_an_ensemble_the_bundle_loads(tmp_path, capsys):
+    from precomp.cli import main
+    from precomp.ident.bundle import ModelBundle
+    from precomp.ident.ensemble import EnsembleAxisModel
+    from precomp.ident.io import read_metadata
+    from precomp.logs import write_run
+    from precomp.machine import load_machine
+
+    meta = _machine_meta(load_preset())
+    data = tmp_path / "data"
+    for seed in range(3):
+        write_run(_run(500, seed, meta=meta), data / f"run_{seed}.mcap")
+    out = tmp_path / "models"
+    args = ["train", str(data), "-o", str(out), "--epochs", "1", "--threads", "1", "--no-progress", "--members", "2"]
+    assert main([*args, "--seed", "3"]) == 0
+    files = ["ann_x.pt", "ann_x_1.pt", "ann_y.pt", "ann_y_1.pt", "metadata.json"]
+    assert sorted(p.name for p in out.iterdir()) == files
+    member = read_metadata(out / "metadata.json")["axes"]["x"]["members"][0]
+    assert member["file"] == "ann_x_1.pt" and member["seed"] == 4 and member["validation"]["std_um"] > 0
+    assert "member ann_x_1.pt (seed 4)" in capsys.readouterr().out
+    bundle = ModelBundle.load(out, load_machine("xy_linear_motor"), require_lti=False)
+    ens = bundle.ann["x"]
+    assert isinstance(ens, EnsembleAxisModel) and [m.seed for m in ens.members] == [3, 4]
+    r = _reference(300, 5)
+    assert np.max(np.abs(ens.members[0].predict(r) - ens.members[1].predict(r))) > 0
+    assert main([*args[:-1], "0"]) == 2  # --members 0: one line, exit 2
+
+
 def test_validate_models_reports_table_2a(tmp_path):
     from precomp.ident.validate import validate_models
     from precomp.machine import load_machine

@@ -28,8 +28,8 @@ def machine():
 def folder(tmp_path: Path) -> Path:
     out = tmp_path / "models"
     out.mkdir()
-    for name in ("ann_x.pt", "ann_y.pt", "lti.json", "metadata.json"):
-        shutil.copy(REPO / "models" / name, out / name)
+    for path in [*(REPO / "models").glob("ann_*.pt"), REPO / "models" / "lti.json", REPO / "models" / "metadata.json"]:
+        shutil.copy(path, out / path.name)
     return out
 
 
@@ -39,6 +39,8 @@ def test_shipped_models_load_and_record_their_checksums(machine) -> None:
     assert all(meta["axes"][a]["checksum"].startswith("sha256:") for a in ("x", "y"))
     assert json.loads((REPO / "models" / "lti.json").read_text())["checksum"].startswith("sha256:")
     assert bundle.rate_hz == 400.0
+    # the shipped models are the mean of three networks per axis (seeds 0, 1, 2), each checked at load
+    assert all([m.seed for m in bundle.ann[a].members] == [0, 1, 2] for a in ("x", "y"))
 
 
 def _swap(f: Path) -> None:
@@ -115,3 +117,35 @@ def test_metadata_without_checksums_is_refused_until_they_are_added(folder: Path
     add_checksums(folder)
     assert ModelBundle.load(folder, machine).axes == ("x", "y")
     assert (folder / "ann_x.pt").read_bytes() == weights  # only the metadata was rewritten
+
+
+def test_members_listed_in_metadata_load_as_an_ensemble_and_are_checked(folder: Path, machine) -> None:
+    import numpy as np
+
+    from precomp.ident.ann import AxisModel, save_members
+    from precomp.ident.ensemble import EnsembleAxisModel
+
+    meta = json.loads((folder / "metadata.json").read_text())
+    for a in ("x", "y"):  # the shipped folder's members out: one network per axis
+        for m in meta["axes"][a].pop("members", []):
+            (folder / m["file"]).unlink()
+    (folder / "metadata.json").write_text(json.dumps(meta))
+    single = ModelBundle.load(folder, machine)
+    assert not isinstance(single.ann["x"], EnsembleAxisModel)
+    members = {a: [AxisModel.load(folder / f"ann_{a}.pt")] for a in ("x", "y")}
+    save_members(members, folder, [])
+    assert sorted(p.name for p in folder.glob("ann_*.pt")) == ["ann_x.pt", "ann_x_1.pt", "ann_y.pt", "ann_y_1.pt"]
+    bundle = ModelBundle.load(folder, machine)
+    assert all(isinstance(bundle.ann[a], EnsembleAxisModel) and len(bundle.ann[a]) == 2 for a in ("x", "y"))
+    r = np.linspace(0.0, 0.01, 300)
+    np.testing.assert_allclose(bundle.ann["x"].predict(r), single.ann["x"].predict(r), rtol=0, atol=1e-15)
+    meta_path = folder / "metadata.json"
+    meta = json.loads(meta_path.read_text())
+    meta["axes"]["x"]["members"][0]["checksum"] = "sha256:" + "0" * 64
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(PrecompError, match="ann_x_1.pt: the model does not match the checksum"):
+        ModelBundle.load(folder, machine)
+    meta["axes"]["x"]["members"][0]["file"] = "../ann_x.pt"
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(PrecompError, match="is not an ann_x_<k>.pt here"):
+        ModelBundle.load(folder, machine)
