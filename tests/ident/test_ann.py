@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -383,15 +384,21 @@ def test_runs_from_two_presets_are_refused():
         ann.train_models(runs, ["x"], progress=False, epochs=1, **NET)
 
 
-def test_cli_train_writes_models_and_metadata(tmp_path, capsys):
-    from precomp.cli import main
-    from precomp.ident.io import read_metadata
+def _logged_runs(folder) -> tuple[Path, dict]:
+    """Three short runs of the stand-in machine logged as MCAP files in ``folder``, and their machine metadata."""
     from precomp.logs import write_run
 
     meta = _machine_meta(load_preset())
-    data = tmp_path / "data"
     for seed in range(3):
-        write_run(_run(500, seed, meta=meta), data / f"run_{seed}.mcap")
+        write_run(_run(500, seed, meta=meta), folder / f"run_{seed}.mcap")
+    return folder, meta
+
+
+def test_cli_train_writes_models_and_metadata(tmp_path, capsys):
+    from precomp.cli import main
+    from precomp.ident.io import read_metadata
+
+    data, meta = _logged_runs(tmp_path / "data")
     out = tmp_path / "models"
     assert main(["train", str(data), "-o", str(out), "--epochs", "1", "--threads", "1", "--no-progress"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["ann_x.pt", "ann_y.pt", "metadata.json"]
@@ -410,13 +417,9 @@ def test_cli_train_members_writes_an_ensemble_the_bundle_loads(tmp_path, capsys)
     from precomp.ident.bundle import ModelBundle
     from precomp.ident.ensemble import EnsembleAxisModel
     from precomp.ident.io import read_metadata
-    from precomp.logs import write_run
     from precomp.machine import load_machine
 
-    meta = _machine_meta(load_preset())
-    data = tmp_path / "data"
-    for seed in range(3):
-        write_run(_run(500, seed, meta=meta), data / f"run_{seed}.mcap")
+    data, _ = _logged_runs(tmp_path / "data")
     out = tmp_path / "models"
     args = ["train", str(data), "-o", str(out), "--epochs", "1", "--threads", "1", "--no-progress", "--members", "2"]
     assert main([*args, "--seed", "3"]) == 0
