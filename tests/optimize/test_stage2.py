@@ -124,9 +124,9 @@ def test_reduces_predicted_error_on_a_corner(ann, corner):
     assert res.cost_final < 0.05 * res.cost_initial
     # the reported numbers are those of the returned r
     np.testing.assert_allclose(res.gamma, predict((ann, ann), res.r))
-    cost, slack = penalised(
-        res.gamma, target, np.column_stack([-np.sin(alpha), np.cos(alpha)]), np.full(len(alpha), TOL)
-    )
+    # stage 2 counts its slack beyond the aim band, aim_band_fraction · μ
+    band = np.full(len(alpha), TOL * small_config().aim_band_fraction)
+    cost, slack = penalised(res.gamma, target, np.column_stack([-np.sin(alpha), np.cos(alpha)]), band)
     assert cost == pytest.approx(res.cost_final)
     assert slack == pytest.approx(res.slack_sum, abs=1e-12)
     assert not check_limits(Trajectory(res.r), LIMITS)
@@ -171,7 +171,8 @@ def test_end_samples_bind_the_tangential_error_too(ann, corner):
     tangential = np.abs(np.cos(alpha) * err[:, 0] + np.sin(alpha) * err[:, 1])
     normal = np.column_stack([-np.sin(alpha), np.cos(alpha)])
     assert np.all(tangential[[0, 1, 2, -3, -2, -1]] <= TOL * 1.01 + res.slack_sum)
-    _, slack = penalised(res.gamma, target, normal, np.full(len(alpha), TOL), end_samples=3)
+    band = np.full(len(alpha), TOL * small_config().aim_band_fraction)
+    _, slack = penalised(res.gamma, target, normal, band, end_samples=3)
     assert slack == pytest.approx(res.slack_sum, abs=1e-12)
 
 
