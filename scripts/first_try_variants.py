@@ -1,0 +1,155 @@
+"""Issue 20 item 3, tried and not kept: the first try with stage 2 changed where the models are least sure.
+
+Usage: python scripts/first_try_variants.py VARIANT [--parts all|NAME,...|FILE.svg,...] [--amax 1,3]
+       [--seeds 0-5] [--speed-m-s 0.04] [--fraction 0.0] [--smooth-gain 10] [--lowpass-hz 40] [--json]
+
+The first try's worst samples are where the stage is slow (corners at 10-30 mm/s, an axis creeping or reversing):
+there the models predict 3-5 µm and the machine gives 14-24 µm on every seed. Each VARIANT changes stage 2 there:
+
+* ``band-slow``: leave room where the part is slow: the band stage 2 aims within is f(v) · μ per sample, f rising
+  linearly from ``--fraction`` at standstill to ``[stage2] aim_band_fraction`` at the target's path speed
+  ``--speed-m-s`` (m/s) and above.
+* ``smooth-slow``: trust the models' corrections less where the part is slow: stage 2's smoothness weight on the
+  correction's second differences is ``smooth_weight`` · (1 + ``--smooth-gain`` · (1 − v / v_s)) below v_s =
+  ``--speed-m-s``.
+* ``lowpass``: keep only the correction's slow part: stage 2's reference becomes r₀ + LP(r − r₀), r₀ stage 1's
+  reference and LP a zero-phase second-order Butterworth low-pass at ``--lowpass-hz`` (the models mispredict the
+  machine's response to a change of r most above 40 Hz, docs/results/refine.md).
+
+Each part is measured as ``scripts/first_try.py`` measures it (one optimization per a_max, the program and its
+same-time baseline job run with every seed); ``first_try.py`` with the same arguments measures the package's own
+stage 2. The variant is patched into ``precomp.optimize`` for this process only; the package has no such setting
+(docs/results/settings_history.md says why).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the scripts' own helpers
+
+import numpy as np  # noqa: E402
+from first_try import measure, parts_from, seeds_from  # noqa: E402
+
+VARIANTS = ("band-slow", "smooth-slow", "lowpass")
+
+
+def slowness(target: np.ndarray, rate_hz: float, speed_m_s: float) -> np.ndarray:
+    """Per sample of ``target`` (M, 2) m: 1 at standstill, falling linearly to 0 at path speed ``speed_m_s``."""
+    v = np.linalg.norm(np.gradient(target, axis=0), axis=1) * rate_hz
+    return 1.0 - np.clip(v / speed_m_s, 0.0, 1.0)
+
+
+def band_slow(speed_m_s: float, fraction: float) -> None:
+    """Stage 2's band f(v) · μ per sample in this process."""
+    import precomp.optimize.beside as beside
+    import precomp.optimize.stage2 as stage2
+
+    package_problem_of = stage2.problem_of
+
+    def problem_of(problem: Any, models: Any, start: Any, cfg: Any) -> Any:
+        pb = package_problem_of(problem, models, start, cfg)
+        slow = slowness(start.target, problem.rate_hz, speed_m_s)
+        pb.tol[:] = problem.tol_m * (cfg.aim_band_fraction - (cfg.aim_band_fraction - fraction) * slow)
+        return pb
+
+    stage2.problem_of = problem_of
+    beside.problem_of = problem_of  # it imported the name
+
+
+def smooth_slow(speed_m_s: float, gain: float) -> None:
+    """Stage 2's smoothness weight raised where the target is slow, in this process."""
+    import scipy.sparse as sps
+
+    import precomp.optimize.stage2 as stage2
+
+    window = threading.local()  # the window being set up: _roughness is not told where it lies
+    package_setup, package_roughness = stage2._WindowNLP.setup, stage2._roughness
+
+    def setup(self: Any) -> Any:
+        window.at = (self.pb, self.s, self.e)
+        try:
+            return package_setup(self)
+        finally:
+            window.at = None
+
+    def roughness(L: int, nx: int, i_dr: int, weight: float) -> Any:
+        at = getattr(window, "at", None)
+        if weight <= 0 or L < 3 or at is None:
+            return package_roughness(L, nx, i_dr, weight)
+        pb, s, e = at
+        slow = slowness(pb.target, pb.rate_hz, speed_m_s)[s:e]
+        d2 = sps.diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(L - 2, L))
+        block = d2.T @ sps.diags(weight * (1.0 + gain * slow[1:-1])) @ d2
+        out = sps.lil_matrix((nx, nx))
+        out[i_dr : i_dr + 2 * L, i_dr : i_dr + 2 * L] = sps.block_diag([block, block])
+        return out.tocsr()
+
+    stage2._WindowNLP.setup = setup
+    stage2._roughness = roughness
+
+
+def lowpass(cutoff_hz: float) -> None:
+    """Stage 2's reference replaced by r₀ + LP(r − r₀) (its predicted output with it), in this process."""
+    from scipy.signal import butter, sosfiltfilt
+
+    import precomp.optimize.pipeline as pipeline
+    from precomp.optimize.stage2 import predict
+
+    package_solve = pipeline.solve_stage2
+
+    def solve_stage2(problem: Any, models: Any, start: Any, settings: Any, **options: Any) -> Any:
+        result = package_solve(problem, models, start, settings, **options)
+        sos = butter(2, cutoff_hz, fs=problem.rate_hz, output="sos")
+        r = start.r0 + sosfiltfilt(sos, result.r - start.r0, axis=0)
+        return dataclasses.replace(result, r=r, gamma=predict(models, r))
+
+    pipeline.solve_stage2 = solve_stage2
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    ap.add_argument("variant", choices=VARIANTS, help="what changes in stage 2 (see the module docstring)")
+    ap.add_argument("--parts", default="all", help="all, bundled part names or SVG files (comma list)")
+    ap.add_argument("--amax", default="1,3", help="output acceleration limits, m/s² (comma list)")
+    ap.add_argument("--seeds", default="0-5", help="machine seeds: a range A-B or a comma list")
+    ap.add_argument("--speed-m-s", type=float, default=0.04, help="path speed below which the part is slow, m/s")
+    ap.add_argument("--fraction", type=float, default=0.0, help="band-slow: the band at standstill, a share of μ")
+    ap.add_argument("--smooth-gain", type=float, default=10.0, help="smooth-slow: the weight's rise at standstill")
+    ap.add_argument("--lowpass-hz", type=float, default=40.0, help="lowpass: the correction's cut-off, Hz")
+    ap.add_argument("--json", action="store_true", help="print one JSON line per part and a_max")
+    args = ap.parse_args(argv)
+    if not args.speed_m_s > 0 or not 0 <= args.fraction <= 1 or args.smooth_gain < 0 or not args.lowpass_hz > 0:
+        ap.error("--speed-m-s and --lowpass-hz must be positive, --fraction within [0, 1], --smooth-gain >= 0")
+    if args.variant == "band-slow":
+        band_slow(args.speed_m_s, args.fraction)
+    elif args.variant == "smooth-slow":
+        smooth_slow(args.speed_m_s, args.smooth_gain)
+    else:
+        lowpass(args.lowpass_hz)
+    seeds = seeds_from(args.seeds)
+    for source in parts_from(args.parts):
+        for a in (float(v) for v in args.amax.split(",")):
+            row = measure(source, a, seeds, None)
+            if args.json:
+                print(json.dumps(row, ensure_ascii=False), flush=True)
+            else:
+                print(
+                    f"{row['part']} a_max {a:g}: measured L∞ worst {row['measured_linf_um_worst']:.1f} µm, "
+                    f"improvement {row['improvement_l1_l2_linf_pct_mean']} %, "
+                    f"{'met' if row['criteria_met'] else 'NOT met'}",
+                    flush=True,
+                )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
