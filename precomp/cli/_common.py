@@ -15,10 +15,13 @@ import shutil
 import sys
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from precomp.errors import PrecompError
 from precomp.geometry import bundled_geometry
+
+if TYPE_CHECKING:
+    from precomp.excite import ExciteSettings
 
 # The most samples one reference may have (10 million: 7 h at 400 Hz, about 1 GB of working memory for a baseline;
 # at 4e8 samples a baseline was killed at 22 GB).
@@ -261,3 +264,24 @@ def refine_state(state: str | os.PathLike, trial_log: str | os.PathLike | None, 
         input_files([trial_log], "--trial-log")
         if Path(trial_log).suffix.lower() != ".mcap":
             raise PrecompError(f"--trial-log: {trial_log}: expected a run log (.mcap, from precomp import or run)")
+
+
+def add_excite_option(p: argparse.ArgumentParser) -> None:
+    """``--excite FILE.toml``: the excitation settings (collect, learn)."""
+    p.add_argument(
+        "--excite",
+        type=Path,
+        default=None,
+        metavar="FILE.toml",
+        help="excitation settings: a copy of precomp/excite.toml with values changed, every key present "
+        "(default: the package's)",
+    )
+
+
+def excite_settings(path: Path | None) -> ExciteSettings | None:
+    """The ``--excite`` file's settings, validated (None: the package's)."""
+    if path is None:
+        return None
+    from precomp.excite import load_config
+
+    return parsed("--excite", load_config, path)

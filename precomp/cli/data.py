@@ -87,6 +87,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="data-set seed (default 0)")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     check.add_machine_option(p, "xy_linear_motor")
+    check.add_excite_option(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_collect)
 
@@ -198,15 +199,18 @@ class _Bar:
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    """``precomp collect -o DIR --minutes M [--seed N] [--workers K] [--machine NAME|FILE.toml]``."""
+    """``precomp collect -o DIR --minutes M [--seed N] [--workers K] [--machine NAME|FILE.toml] [--excite FILE]``."""
     import time
 
     check.output_dir(args.output, "-o")
     check.minutes(args.minutes, out_dir=args.output)
     check.seed(args.seed)
     check.workers(args.workers)
+    config = check.excite_settings(args.excite)
     t0 = time.perf_counter()
-    files = collect(args.output, args.minutes, args.seed, args.workers, args.machine, progress=not args.no_progress)
+    files = collect(
+        args.output, args.minutes, args.seed, args.workers, args.machine, progress=not args.no_progress, config=config
+    )
     print_json(
         {
             "output": str(args.output),

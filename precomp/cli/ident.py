@@ -309,6 +309,7 @@ def _register_learn(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the data set and the training (default 0)")
     p.add_argument("--workers", type=int, default=1, help="worker processes for collecting and training (default 1)")
+    check.add_excite_option(p)
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress lines or bars")
     p.set_defaults(func=cmd_learn)
@@ -323,6 +324,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
     check.seed(args.seed)
     check.workers(args.workers)
     machine = load_machine(args.machine or "xy_linear_motor")
+    excite = check.excite_settings(args.excite)
 
     def say(message: str) -> None:
         if not args.no_progress:
@@ -338,6 +340,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
         workers=args.workers,
         progress=say,
         bars=not args.no_progress,
+        excite=excite,
     )
     if args.json:
         print_json(report)

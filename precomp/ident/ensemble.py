@@ -1,8 +1,8 @@
 """Several ANNs of one axis as one sequence model: their mean prediction, and their spread.
 
-Networks trained on the same data from other seeds err alike where the data are clear and differently where they
-are thin, so the mean of a few predicts better than any one of them at the samples where one errs most, and the
-optimizer, which seeks the reference whose prediction is best, finds less of one network's error to exploit
+Networks trained on the same data from other seeds differ a little in what they learned, so the mean of a few
+predicts somewhat better than one, and the optimizer, which seeks the reference whose prediction is best, finds
+less of one network's error to exploit; where the data leave all of them wrong they are wrong together
 (measured: docs/identification.md "Ensembles"). :class:`EnsembleAxisModel` has the interface stage 2 and the ILC
 use (:class:`precomp.optimize.stage2.SequenceModel` with the band Jacobian), so the optimizer takes it as it takes
 one :class:`~precomp.ident.ann.AxisModel`.
@@ -62,7 +62,8 @@ class EnsembleAxisModel:
         return self.predict_windows(self.windows(reference_1d))
 
     def spread(self, reference_1d: np.ndarray) -> np.ndarray:
-        """The members' standard deviation (N,), m, per sample: where they disagree, the data were thin."""
+        """The members' standard deviation (N,), m, per sample (it ranks samples by doubt but is far below the error
+        where all members are wrong: docs/identification.md "Ensembles")."""
         w = self.windows(reference_1d)
         return np.std([m.predict_windows(w) for m in self.members], axis=0)
 

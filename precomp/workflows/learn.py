@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from precomp.errors import PrecompError
+from precomp.excite import ExciteSettings
 from precomp.ident.ann import read_runs, save_models, train_models
 from precomp.ident.bundle import ModelBundle
 from precomp.ident.io import expand_data_paths, machine_of_runs, model_metadata, read_metadata
@@ -42,6 +43,7 @@ def learn(
     workers: int = 1,
     progress: Progress | None = None,
     bars: bool = False,
+    excite: ExciteSettings | None = None,
 ) -> dict[str, Any]:
     """Models of ``machine`` in ``out_dir``; returns the identification report.
 
@@ -49,6 +51,8 @@ def learn(
     ``machine``'s); otherwise ``minutes`` of motion are collected into it (resumable), which needs a machine precomp
     can run. ``budget_s``: wall-clock seconds for training both axes (each axis gets the budget divided by the
     axes trained at a time, ``workers``). ``seed``: the data set's and the training's. ``bars``: tqdm bars.
+    ``excite``: the excitation settings of the data collected (default ``excite.toml``'s); resuming a data set
+    begun with other settings is refused, a complete one is used as it is.
     """
     if not budget_s > 0:
         raise PrecompError(f"learn: the training budget must be positive, got {budget_s} s", option="budget_min")
@@ -59,7 +63,7 @@ def learn(
     t0 = time.perf_counter()
     if not _complete(data):
         say(f"collecting {minutes:g} min of identification data on {machine.name} into {data}")
-        collect(data, minutes, seed=seed, workers=workers, machine=machine, progress=bars)
+        collect(data, minutes, seed=seed, workers=workers, machine=machine, progress=bars, config=excite)
     timing["data_s"] = time.perf_counter() - t0
     paths = expand_data_paths([data], ".mcap")
     runs = read_runs(paths, progress=bars)

@@ -17,6 +17,7 @@ import pytest
 
 from precomp.errors import PrecompError
 from precomp.excite import (
+    CONFIG_PATH,
     SHARP_KINDS,
     ExciteSettings,
     default_limits,
@@ -280,3 +281,34 @@ def test_cli_collect_on_the_simulated_stage(tmp_path: Path, capsys: pytest.Captu
     assert run.meta["limiter_active"] is bool(run.limiter.any()) is bool(violations)
     assert {v.kind for v in violations} <= {"acceleration"}
     assert np.abs(run.measured - setpoints(run)).max() < 5e-3  # it followed the (limited) reference
+
+
+def test_cli_collect_and_learn_take_excitation_settings(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``--excite FILE``: the data set is made (and its hash recorded) with that file's settings; a bad file is
+    refused in one line, nothing collected; a data set begun with other settings is not resumed."""
+    from precomp.cli import main
+    from precomp.workflows.collect import recipe_hash
+
+    pytest.importorskip("precomp.machine.simulated_stage")
+    package = CONFIG_PATH.read_text(encoding="utf-8")
+    changed = tmp_path / "excite.toml"
+    changed.write_text(package.replace("timelaw_fraction = 0.2", "timelaw_fraction = 0.5"))
+    assert load_config(changed).plan.timelaw_fraction == 0.5
+    ds = tmp_path / "ds"
+    argv = ["collect", "-o", str(ds), "--minutes", "0.1", "--seed", "3", "--no-progress"]
+    assert main([*argv, "--excite", str(changed)]) == 0
+    capsys.readouterr()
+    manifest = json.loads((ds / "dataset.json").read_text())
+    assert manifest["excite_config_hash"] == recipe_hash(load_config(changed)) != recipe_hash(load_config())
+    bad = tmp_path / "bad.toml"
+    bad.write_text(package.replace("timelaw_fraction = 0.2", "timelaw_fraction = 0.9"))
+    for command in (
+        ["collect", "-o", str(tmp_path / "other"), "--minutes", "0.1"],
+        ["learn", "-o", str(tmp_path / "m")],
+    ):
+        assert main([*command, "--excite", str(bad), "--no-progress"]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("precomp: error: --excite: ") and "timelaw_fraction" in lines[0]
+    assert not (tmp_path / "other").exists() and not (tmp_path / "m").exists()
+    assert main([*argv, "--minutes", "0.2"]) == 2  # resuming with the package's settings: another recipe
+    assert "excit" in capsys.readouterr().err
