@@ -40,12 +40,13 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.reference and args.baseline_s is not None:
         p.error("--reference and --baseline-s exclude each other")
-    if args.amax is None and not (args.reference or args.baseline_s is not None):
+    given = args.reference or args.baseline_s is not None
+    if args.amax is None and not given:
         p.error("--amax is needed to optimize the part")
-    if args.machine and not (args.reference or args.baseline_s is not None):
+    if args.machine and not given:
         p.error("--machine needs --reference or --baseline-s: the shipped models are another machine's")
     try:
-        machine = load_machine(args.machine) if args.machine else ModelBundle.load_with_machine(None, None)[0]
+        machine, models = (load_machine(args.machine), None) if args.machine else ModelBundle.load_with_machine(None)
         part = load_part(resolve_part(args.part), limits=machine.limits)
     except PrecompError as exc:
         p.exit(2, f"floor.py: error: {exc}\n")
@@ -55,7 +56,6 @@ def main(argv: list[str] | None = None) -> int:
     elif args.baseline_s is not None:
         ref = baseline(contour, args.baseline_s)
     else:
-        models = ModelBundle.load_with_machine(None, None)[1]
         problem = ContourProblem.create(contour, machine.limits, args.amax, None, None, models.rate_hz)
         ref = optimize_contour(problem, models).reference
     fl = floor(machine, ref, contour, floor_seeds(count=args.seeds))
