@@ -4,11 +4,11 @@ Usage: python scripts/zoo.py [--machines xy_heavy_gantry,xy_light_fast,xy_fricti
        [--budget-min 20] [--parts letter_r,letter_y] [--amax 1,3] [--workers 1] [-o zoo/] [--results DIR] [--json]
 
 For each machine (bundled names or machine files): ``precomp learn`` into ``OUT/<machine>/`` (data, LTI model,
-both ANNs within the budget; a folder that already holds the models is reused), then every part at every a_max
-optimized with those models and run with the same-time baseline on the machine (seed 0). Prints a table like the
-paper's Table 3 per machine, with the models' errors (ANN std on the a_max 1 part baselines, validation split),
-and, with ``--results DIR``, writes ``DIR/zoo.json`` (rendered by ``scripts/render_results.py``). The issue's
-check: L2 ≥ 70 % and L∞ ≥ 65 % improvement, measured L∞ within the tolerance.
+learn's two networks per axis within the budget; a folder that already holds the models is reused), then every part
+at every a_max optimized with those models and run with the same-time baseline on the machine (seed 0). Prints a
+table like the paper's Table 3 per machine, with the models' errors (ANN std on the a_max 1 part baselines,
+validation split), and, with ``--results DIR``, writes ``DIR/zoo.json`` (rendered by ``scripts/render_results.py``).
+The issue's check: L2 ≥ 70 % and L∞ ≥ 65 % improvement, measured L∞ within the tolerance.
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ def records(name: str, learned: dict, cells: list[tuple[str, float, dict]]) -> l
     ann = learned.get("geometries_by_amax", {})
     first = ann[next(iter(ann))]["ann"] if ann else {}
     errors = " / ".join(f"{first[a]['std_um']:.2f}" for a in ("x", "y")) if first else ""
-    val = learned["ann"]
+    val = learned["validation"]["ann"]  # the models' (an ensemble's mean where learn trained several)
     out = []
     for part, a_max, rep in cells:
         job = rep["job"]

@@ -309,6 +309,14 @@ def _register_learn(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the data set and the training (default 0)")
     p.add_argument("--workers", type=int, default=1, help="worker processes for collecting and training (default 1)")
+    p.add_argument(
+        "--members",
+        type=int,
+        default=2,
+        metavar="K",
+        help="networks per axis, from the seeds SEED, SEED + 1, ..., each within 1/K of the budget; the optimizer "
+        "uses their mean (default 2; 1 = one network)",
+    )
     check.add_excite_option(p)
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress lines or bars")
@@ -323,6 +331,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
     check.positive(args.budget_min, "--budget-min", "minutes")
     check.seed(args.seed)
     check.workers(args.workers)
+    check.at_least(args.members, 1, "--members")
     machine = load_machine(args.machine or "xy_linear_motor")
     excite = check.excite_settings(args.excite)
 
@@ -341,11 +350,15 @@ def cmd_learn(args: argparse.Namespace) -> int:
         progress=say,
         bars=not args.no_progress,
         excite=excite,
+        members=args.members,
     )
     if args.json:
         print_json(report)
         return 0
-    print(f"models: {report['models']}  machine {machine.name}, {report['runs']} runs, {report['minutes']:g} min")
+    print(
+        f"models: {report['models']}  machine {machine.name}, {report['runs']} runs, {report['minutes']:g} min, "
+        f"{report['members']} network(s) per axis"
+    )
     lti = ", ".join(f"{a} {v:.2f}" for a, v in report["lti"]["rms_um"].items())
     print(f"LTI free-run error on the data: {lti} um RMS")
     print_error_tables(report)

@@ -18,7 +18,8 @@ Normalisation (``"relative"``: position invariant; the default is ``ann.toml``'s
 subtracts, besides, a least-squares linear prediction ``lin_w · (window - window[-1]) + lin_b``
 fitted to the training windows before training, so the MLP learns only what a linear FIR model
 of the window cannot (the nonlinear part); with :class:`PeriodicFeatures` that linear part also holds
-position-periodic motor forces (cogging, force ripple), which a relative-input network cannot locate;
+position-periodic motor forces (cogging, force ripple), which a relative-input network cannot locate, and with
+:class:`DirectionFeatures` the direction-dependent friction and cable drag;
 ``"linear_position"`` is ``"linear"`` with the absolute position in the newest input (position-dependent
 forces); ``"increments"`` is ``"linear"`` with the window's sample-to-sample increments (standardised) as the
 MLP's inputs instead of its relative positions: the same information, but a corner or a velocity step is a step in
@@ -32,6 +33,7 @@ torch is imported only inside functions: ``import precomp.ident.ann`` stays chea
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 import hashlib
 import io
@@ -69,7 +71,7 @@ NORMALISATIONS = ("relative", "linear", "linear_position", "increments", "absolu
 
 @dataclass(frozen=True)
 class ANNModelSettings:
-    """``ann.toml [model]``: the network, its inputs and the periodic features (keys documented there).
+    """``ann.toml [model]``: the network, its inputs, the periodic and direction features (keys documented there).
 
     The reference rate is not among them: a model is made at the package's
     :data:`~precomp.trajectory.DEFAULT_RATE_HZ` unless its constructor is given another ``rate_hz``.
@@ -85,6 +87,7 @@ class ANNModelSettings:
     periodic_force_m: tuple[float, ...]
     periodic_taps: int
     periodic_stride: int
+    direction_velocity_m_s: tuple[float, ...]
 
 
 @dataclass(frozen=True)
@@ -172,8 +175,7 @@ class PeriodicFeatures:
 
     def indices(self, history: int) -> np.ndarray:
         """Window columns used, oldest first: every ``stride``-th back from the newest, each >= 2."""
-        idx = history - 1 - self.stride * np.arange(self.taps)
-        return idx[idx >= 2][::-1].copy()
+        return _tap_indices(history, self.taps, self.stride)
 
     def count(self, history: int) -> int:
         """Number of features for windows of ``history`` samples."""
@@ -195,6 +197,56 @@ class PeriodicFeatures:
         if not feats:
             return np.empty((len(w), 0))
         return np.concatenate([f.reshape(len(w), -1) for f in feats], axis=1)
+
+
+def _tap_indices(history: int, taps: int, stride: int) -> np.ndarray:
+    """Window columns that carry features, oldest first: every ``stride``-th back from the newest, each >= 2
+    (the backward differences of a column need the two before it)."""
+    idx = history - 1 - stride * np.arange(taps)
+    return idx[idx >= 2][::-1].copy()
+
+
+@dataclass(frozen=True)
+class DirectionFeatures:
+    """Direction-dependent friction as regressors of the fixed linear part ("linear" normalisations).
+
+    Coulomb friction and a cable carrier's rolling drag push against the motion with a force that changes sign with
+    the velocity; the closed loop filters that force into a position error that is linear in it. So, for the window
+    samples ``k`` of :meth:`indices` and each smoothing velocity ``v0`` of ``velocity_m_s`` (m/s), the regressors
+    ``tanh(v_k / v0)`` with the reference's backward-difference velocity ``v_k`` (m/s), fitted by least squares with
+    the FIR part, carry the bulk of the friction's error; the MLP learns what is left (breakaway, pre-sliding).
+    Several ``v0`` let the fit shape the sign change (a Stribeck drop, a drag that saturates over mm/s).
+    ``taps`` and ``stride`` as :class:`PeriodicFeatures`, at ``rate_hz``. Off by default (``ann.toml``): the MLP
+    learns the friction from an hour of data anyway, and the optimizer did worse with them (docs/identification.md).
+    """
+
+    velocity_m_s: tuple[float, ...] = ()
+    taps: int = 40
+    stride: int = 2
+    rate_hz: float = DEFAULT_RATE_HZ
+
+    def __post_init__(self) -> None:
+        if any(not (math.isfinite(v) and v > 0) for v in self.velocity_m_s):
+            raise PrecompError(f"direction features' velocities must be positive, in m/s, got {self.velocity_m_s}")
+        if self.taps < 0 or self.stride < 1:
+            raise PrecompError(f"direction taps must be >= 0 and stride >= 1, got {self.taps} and {self.stride}")
+
+    def indices(self, history: int) -> np.ndarray:
+        """Window columns used, oldest first (as :meth:`PeriodicFeatures.indices`)."""
+        return _tap_indices(history, self.taps, self.stride)
+
+    def count(self, history: int) -> int:
+        """Number of features for windows of ``history`` samples."""
+        return len(self.velocity_m_s) * len(self.indices(history))
+
+    def numpy(self, windows_m: np.ndarray) -> np.ndarray:
+        """Features (B × count) of windows (B × history, absolute positions in m), float64."""
+        w = np.asarray(windows_m, dtype=float)
+        idx = self.indices(w.shape[1])
+        if not self.velocity_m_s or not len(idx):
+            return np.empty((len(w), 0))
+        v = (w[:, idx] - w[:, idx - 1]) * self.rate_hz
+        return np.tanh(v[:, None, :] / np.asarray(self.velocity_m_s)[None, :, None]).reshape(len(w), -1)
 
 
 # --------------------------------------------------------------------------- network
@@ -224,6 +276,7 @@ def _net_class() -> Any:
             position: bool,
             periodic: PeriodicFeatures | None = None,
             increments: bool = False,
+            direction: DirectionFeatures | None = None,
         ) -> None:
             super().__init__()
             layers: list[nn.Module] = []
@@ -252,6 +305,12 @@ def _net_class() -> Any:
                 self.register_buffer("per_pos", torch.as_tensor(p.position_m, dtype=torch.float64).reshape(-1))
                 self.register_buffer("per_force", torch.as_tensor(p.force_m, dtype=torch.float64).reshape(-1))
                 self.register_buffer("per_w", torch.zeros(p.count(history)))
+            self.direction = direction if linear and direction is not None and direction.count(history) else None
+            if self.direction is not None:  # likewise: buffers only when there are any
+                d = self.direction
+                self.register_buffer("dir_idx", torch.as_tensor(d.indices(history), dtype=torch.long))
+                self.register_buffer("dir_v", torch.as_tensor(d.velocity_m_s, dtype=torch.float64).reshape(-1))
+                self.register_buffer("dir_w", torch.zeros(d.count(history)))
 
         def normalise_inputs(self, windows: torch.Tensor) -> torch.Tensor:
             """Network inputs from windows in m."""
@@ -277,6 +336,12 @@ def _net_class() -> Any:
                 feats += [acc.unsqueeze(-1) * torch.sin(phf), acc.unsqueeze(-1) * torch.cos(phf)]
             return torch.cat([f.transpose(1, 2).reshape(len(windows), -1) for f in feats], dim=1)
 
+        def direction_features(self, windows: torch.Tensor) -> torch.Tensor:
+            """:meth:`DirectionFeatures.numpy` in torch (B × count) for windows in m."""
+            idx = self.dir_idx
+            v = (windows[:, idx] - windows[:, idx - 1]) * self.direction.rate_hz
+            return torch.tanh(v.unsqueeze(1) / self.dir_v.to(windows.dtype).unsqueeze(-1)).reshape(len(windows), -1)
+
         def linear_part(self, windows: torch.Tensor) -> torch.Tensor:
             """The fixed least-squares linear prediction relative to the newest sample (0 unless linear)."""
             if not self.linear:
@@ -284,6 +349,8 @@ def _net_class() -> Any:
             y = (windows - windows[:, -1:]) @ self.lin_w + self.lin_b
             if self.periodic is not None:
                 y = y + self.periodic_features(windows) @ self.per_w.to(windows.dtype)
+            if self.direction is not None:
+                y = y + self.direction_features(windows) @ self.dir_w.to(windows.dtype)
             return y
 
         def forward(self, windows: torch.Tensor) -> torch.Tensor:
@@ -304,15 +371,19 @@ def AxisNet(  # noqa: N802 - a factory standing in for the lazily built class
     position: bool = False,
     periodic: PeriodicFeatures | None = None,
     increments: bool = False,
+    direction: DirectionFeatures | None = None,
 ) -> Any:
     """The paper's per-axis MLP (Fig. 4): ``history`` inputs, LeakyReLU hidden layers, one output.
 
     Returns a ``torch.nn.Module``; with the defaults it has 117 322 weights (``linear`` adds a fixed
     FIR predictor as buffers, not trained weights; ``position`` puts the absolute position in the newest
-    input, which is always 0 when relative; ``periodic`` adds position-periodic terms to the fixed linear part;
-    ``increments`` feeds the MLP the window's sample-to-sample increments instead of its relative positions).
+    input, which is always 0 when relative; ``periodic`` adds position-periodic terms to the fixed linear part,
+    ``direction`` friction-direction terms; ``increments`` feeds the MLP the window's sample-to-sample increments
+    instead of its relative positions).
     """
-    return _net_class()(history, tuple(int(n) for n in hidden), slope, relative, linear, position, periodic, increments)
+    return _net_class()(
+        history, tuple(int(n) for n in hidden), slope, relative, linear, position, periodic, increments, direction
+    )
 
 
 def n_weights(net: Any) -> int:
@@ -448,6 +519,7 @@ class AxisModel:
         periodic_force_m: Sequence[float] | None = None,
         periodic_taps: int | None = None,
         periodic_stride: int | None = None,
+        direction_velocity_m_s: Sequence[float] | None = None,
         progress: bool = True,
     ) -> None:
         d = load_defaults()
@@ -475,6 +547,13 @@ class AxisModel:
             tuple(float(p) for p in (m.periodic_force_m if periodic_force_m is None else periodic_force_m)),
             int(m.periodic_taps if periodic_taps is None else periodic_taps),
             int(m.periodic_stride if periodic_stride is None else periodic_stride),
+            self.rate_hz,
+        )
+        velocities = m.direction_velocity_m_s if direction_velocity_m_s is None else direction_velocity_m_s
+        self.direction = DirectionFeatures(
+            tuple(float(v) for v in velocities),
+            self.periodic.taps,
+            self.periodic.stride,
             self.rate_hz,
         )
         # periods given here are kept; else ``fit`` takes the machine's (ann.toml periodic_from = "machine")
@@ -518,6 +597,7 @@ class AxisModel:
             "periodic_force_m": list(self.periodic.force_m),
             "periodic_taps": self.periodic.taps,
             "periodic_stride": self.periodic.stride,
+            "direction_velocity_m_s": list(self.direction.velocity_m_s),
         }
 
     def _torch_device(self) -> str:
@@ -541,12 +621,18 @@ class AxisModel:
             position=self.normalisation == "linear_position",
             periodic=self.periodic,
             increments=self.normalisation == "increments",
+            direction=self.direction,
         )
 
     # ---- fitting
 
     def fit(self, runs: Sequence[Run], axis: str | int) -> AxisModel:
         """Train on one axis of ``runs`` (``precomp.logs.Run``); the validation split holds out whole runs."""
+        series = self._axis_series(runs, axis)
+        return self.fit_series(series, names=[_run_name(run, k) for k, run in enumerate(runs)])
+
+    def _axis_series(self, runs: Sequence[Run], axis: str | int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """One axis's (reference, measured) pairs of ``runs``; sets ``meta`` and the machine's periodic features."""
         if not runs:
             raise PrecompError("no runs to train on")
         series = [axis_series(run, axis, self.rate_hz, self.limited_setpoints) for run in runs]
@@ -556,7 +642,33 @@ class AxisModel:
         }
         if self.periodic_from == "machine":
             self.periodic, self.meta["periodic_from"] = _machine_periodic(runs, axis, self.periodic, series)
-        return self.fit_series(series, names=[_run_name(run, k) for k, run in enumerate(runs)])
+        return series
+
+    def linear_validation(self, runs: Sequence[Run], axis: str | int) -> dict[str, float]:
+        """The fixed linear part alone (FIR, periodic and direction features; no MLP), fitted on the training split
+        as :meth:`fit` fits it: its error on the validation split, ``std_um``, ``rms_um`` and ``max_um`` (µm).
+
+        A cheap measure of what the features carry (seconds, not a training); normalisations with a linear part only.
+        """
+        if self.normalisation not in ("linear", "linear_position", "increments"):
+            raise PrecompError(f"normalisation {self.normalisation!r} has no linear part")
+        series = self._axis_series(runs, axis)
+        train_idx, val_idx = split_runs(len(series), self.val_fraction, self.seed)
+        train = _Samples([series[k] for k in train_idx], self.history, self.lag)
+        val = _Samples([series[k] for k in val_idx], self.history, self.lag)
+        net = self._new_net()
+        lin_w, lin_b, feat_w = _least_squares_linear(train, self.history, net.periodic, net.direction)
+        coef = np.concatenate([lin_w, [lin_b], feat_w])
+        view, err = val.window_view(), np.empty(len(val))
+        for a in range(0, len(val), 65536):
+            w = view[val.starts[a : a + 65536]]
+            err[a : a + 65536] = _linear_regressors(w, net.periodic, net.direction) @ coef + w[:, -1]
+        err -= val.target
+        return {
+            "std_um": float(err.std() * 1e6),
+            "rms_um": float(np.sqrt(np.mean(err**2)) * 1e6),
+            "max_um": float(np.abs(err).max() * 1e6),
+        }
 
     def fit_series(
         self, series: Sequence[tuple[np.ndarray, np.ndarray]], names: Sequence[str] | None = None
@@ -624,12 +736,15 @@ class AxisModel:
         if net.relative:
             y = y - train.seq[train.starts[pick] + self.history - 1]
         if net.linear:
-            lin_w, lin_b, per_w = _least_squares_linear(train, self.history, net.periodic)
+            lin_w, lin_b, feat_w = _least_squares_linear(train, self.history, net.periodic, net.direction)
             net.lin_w.copy_(torch.as_tensor(lin_w))
             net.lin_b.fill_(lin_b)
+            n_per = net.periodic.count(self.history) if net.periodic is not None else 0
             if net.periodic is not None:
-                net.per_w.copy_(torch.as_tensor(per_w))
-            y = y - _linear_regressors(windows_m, net.periodic) @ _linear_coef(net)
+                net.per_w.copy_(torch.as_tensor(feat_w[:n_per]))
+            if net.direction is not None:
+                net.dir_w.copy_(torch.as_tensor(feat_w[n_per:]))
+            y = y - _linear_regressors(windows_m, net.periodic, net.direction) @ _linear_coef(net)
         w = _mlp_inputs(windows_m, net.relative, net.position, net.increments)
         in_offset, in_scale = w.mean(axis=0), w.std(axis=0)
         in_scale = np.maximum(in_scale, max(float(in_scale.max()) * 1e-3, 1e-9))
@@ -806,7 +921,8 @@ class AxisModel:
 
         ``layers``: [(W (n_out × n_in), b (n_out,)), ...]; ``slope``; ``relative``; ``lin_w`` (history,) and
         ``lin_b`` of the linear part (None / 0 unless normalisation "linear"); ``periodic`` (a
-        :class:`PeriodicFeatures` or None) and ``per_w`` (its weights or None); ``in_offset``/``in_scale``
+        :class:`PeriodicFeatures` or None) and ``per_w`` (its weights or None), ``direction`` and ``dir_w`` the same
+        for :class:`DirectionFeatures`; ``in_offset``/``in_scale``
         (history,), ``out_offset``/``out_scale`` (floats); ``history``; ``lag``.
         """
         net = self._inference_net()
@@ -821,6 +937,8 @@ class AxisModel:
             "lin_b": float(net.lin_b) if net.linear else 0.0,
             "periodic": net.periodic,
             "per_w": net.per_w.numpy().copy() if net.periodic is not None else None,
+            "direction": net.direction,
+            "dir_w": net.dir_w.numpy().copy() if net.direction is not None else None,
             "in_offset": net.in_offset.numpy().copy(),
             "in_scale": net.in_scale.numpy().copy(),
             "out_offset": float(net.out_offset),
@@ -926,8 +1044,8 @@ class AxisModel:
         if machine is not None:
             check_machine(meta, machine)
         try:
-            # files written before the periodic features had none: keep them so, whatever ann.toml now says
-            cfg = {"periodic_position_m": [], "periodic_force_m": [], **state["config"]}
+            # files written before the periodic or direction features had none: keep them so, whatever ann.toml says
+            cfg = {"periodic_position_m": [], "periodic_force_m": [], "direction_velocity_m_s": [], **state["config"]}
             model = cls(device=device, progress=False, **cfg)
             tensors = state["state_dict"]
             for name, tensor in tensors.items():
@@ -985,6 +1103,8 @@ def numpy_forward(weights: dict[str, Any], windows_m: np.ndarray) -> np.ndarray:
         y = y + rel @ weights["lin_w"] + weights["lin_b"]
     if weights.get("per_w") is not None:
         y = y + weights["periodic"].numpy(w) @ weights["per_w"]
+    if weights.get("dir_w") is not None:
+        y = y + weights["direction"].numpy(w) @ weights["dir_w"]
     return y + w[:, -1] if weights["relative"] else y
 
 
@@ -1014,37 +1134,45 @@ def _machine_periodic(
         position, force = tuple(periods["position_m"][index]), tuple(periods["force_m"][index])
         if position or force:
             source = f"machine {preset['machine']['name']}"
-            return PeriodicFeatures(position, force, listed.taps, listed.stride, listed.rate_hz), source
+            return dataclasses.replace(listed, position_m=position, force_m=force), source
     found = estimate_periods(series, listed.rate_hz)
     position = tuple(q for p in found.position_m for q in (p, p / 2))
-    return PeriodicFeatures(position, found.force_m, listed.taps, listed.stride, listed.rate_hz), found.describe()
+    return dataclasses.replace(listed, position_m=position, force_m=found.force_m), found.describe()
 
 
-def _linear_regressors(w: np.ndarray, periodic: PeriodicFeatures | None) -> np.ndarray:
-    """Regressors of the fixed linear part for windows (B × history, m): window - newest, 1, periodic features."""
+def _linear_regressors(
+    w: np.ndarray, periodic: PeriodicFeatures | None, direction: DirectionFeatures | None = None
+) -> np.ndarray:
+    """Regressors of the fixed linear part for windows (B × history, m): window - newest, 1, periodic features,
+    direction features."""
     cols = [w - w[:, -1:], np.ones((len(w), 1))]
-    if periodic is not None:
-        cols.append(periodic.numpy(w))
+    cols += [f.numpy(w) for f in (periodic, direction) if f is not None]
     return np.concatenate(cols, axis=1)
 
 
 def _least_squares_linear(
-    s: _Samples, history: int, periodic: PeriodicFeatures | None = None, ridge: float = 1e-9, chunk: int = 65536
+    s: _Samples,
+    history: int,
+    periodic: PeriodicFeatures | None = None,
+    direction: DirectionFeatures | None = None,
+    ridge: float = 1e-9,
+    chunk: int = 65536,
 ) -> tuple[np.ndarray, float, np.ndarray]:
     """Least-squares linear predictor of ``target - newest`` over all windows of ``s``.
 
-    Regressors: the FIR part ``window - newest`` and an intercept, plus ``periodic``'s features.
+    Regressors: the FIR part ``window - newest`` and an intercept, plus ``periodic``'s and ``direction``'s
+    features.
     Normal equations accumulated in chunks (memory: one chunk of windows); ``ridge`` is relative to each
     regressor's own sum of squares, enough to keep the system well posed where inputs are collinear.
-    Returns the FIR weights (history,), the intercept (m) and the periodic weights (count,).
+    Returns the FIR weights (history,), the intercept (m) and the features' weights (periodic, then direction).
     """
     view = s.window_view()
-    n = history + 1 + (periodic.count(history) if periodic is not None else 0)
+    n = history + 1 + sum(f.count(history) for f in (periodic, direction) if f is not None)
     gram = np.zeros((n, n))
     rhs = np.zeros(n)
     for a in range(0, len(s), chunk):
         w = view[s.starts[a : a + chunk]]
-        x = _linear_regressors(w, periodic)
+        x = _linear_regressors(w, periodic, direction)
         y = s.target[a : a + chunk] - w[:, -1]
         gram += x.T @ x
         rhs += x.T @ y
@@ -1061,6 +1189,8 @@ def _linear_coef(net: Any) -> np.ndarray:
     parts = [net.lin_w.cpu().numpy().astype(float), [float(net.lin_b)]]
     if net.periodic is not None:
         parts.append(net.per_w.cpu().numpy().astype(float))
+    if net.direction is not None:
+        parts.append(net.dir_w.cpu().numpy().astype(float))
     return np.concatenate(parts)
 
 
@@ -1069,7 +1199,7 @@ def _linear_predict(net: Any, s: _Samples, chunk: int = 65536) -> np.ndarray:
     view, coef = s.window_view(), _linear_coef(net)
     out = np.empty(len(s))
     for a in range(0, len(s), chunk):
-        out[a : a + chunk] = _linear_regressors(view[s.starts[a : a + chunk]], net.periodic) @ coef
+        out[a : a + chunk] = _linear_regressors(view[s.starts[a : a + chunk]], net.periodic, net.direction) @ coef
     return out
 
 
@@ -1214,6 +1344,7 @@ def save_models(
                 "force_m": list(model.periodic.force_m),
                 "from": model.meta.get("periodic_from", "given"),
             },
+            "direction_velocity_m_s": list(model.direction.velocity_m_s),
         }
     meta = {
         **common,

@@ -2,10 +2,11 @@
 
 ``learn(out_dir, machine, minutes, budget_s)`` collects the identification data set on a simulated machine (or takes
 the folder of runs given, e.g. imported from an external machine's logs with ``precomp import --plan``), identifies
-the closed loop's LTI model (``lti.json``), trains one ANN per axis within ``budget_s`` of wall-clock time
-(``ann_<axis>.pt``, ``metadata.json``) and validates the models as ``precomp validate-models`` does: prediction
-errors on the ANN's validation split and, on machines precomp can run, on the test parts' baselines.
-Every file is written under a temporary name and renamed; a data set already in the data folder is resumed.
+the closed loop's LTI model (``lti.json``), trains ``members`` ANNs per axis within ``budget_s`` of wall-clock time
+(``ann_<axis>.pt``, ensemble members ``ann_<axis>_<k>.pt``, ``metadata.json``) and validates the models as
+``precomp validate-models`` does: prediction errors on the ANN's validation split and, on machines precomp can
+run, on the test parts' baselines. Every file is written under a temporary name and renamed; a data set already in
+the data folder is resumed.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import Any
 
 from precomp.errors import PrecompError
 from precomp.excite import ExciteSettings
-from precomp.ident.ann import read_runs, save_models, train_models
+from precomp.ident.ann import AxisModel, read_runs, save_members, save_models, train_models
 from precomp.ident.bundle import ModelBundle
 from precomp.ident.io import expand_data_paths, machine_of_runs, model_metadata, read_metadata
 from precomp.ident.lti import SubspaceIdentifier
@@ -44,6 +45,7 @@ def learn(
     progress: Progress | None = None,
     bars: bool = False,
     excite: ExciteSettings | None = None,
+    members: int = 2,
 ) -> dict[str, Any]:
     """Models of ``machine`` in ``out_dir``; returns the identification report.
 
@@ -52,8 +54,11 @@ def learn(
     can run. ``budget_s``: wall-clock seconds for training both axes (each axis gets the budget divided by the
     axes trained at a time, ``workers``). ``seed``: the data set's and the training's. ``bars``: tqdm bars.
     ``excite``: the excitation settings of the data collected (default ``excite.toml``'s); resuming a data set
-    begun with other settings is refused, a complete one is used as it is.
+    begun with other settings is refused, a complete one is used as it is. ``members``: networks per axis, from the
+    seeds ``seed``, ``seed + 1``, … (an ensemble whose mean the optimizer uses), each within its share of the budget.
     """
+    if members < 1:
+        raise PrecompError(f"learn: need at least one network per axis, got {members}", option="members")
     if not budget_s > 0:
         raise PrecompError(f"learn: the training budget must be positive, got {budget_s} s", option="budget_min")
     out = Path(out_dir)
@@ -81,8 +86,10 @@ def learn(
     t2 = time.perf_counter()
     axes = list(runs[0].reference.axes)
     say(f"training {', '.join(axes)} within {budget_s:.0f} s")
-    models = _train_within(runs, axes, budget_s, workers, seed, bars)
-    save_models(models, out, paths, generation=1, generations=1)
+    nets = _ensemble_within(runs, axes, budget_s, members, workers, seed, bars, say)
+    save_models({a: m[0] for a, m in nets.items()}, out, paths, generation=1, generations=1)
+    if members > 1:
+        save_members({a: m[1:] for a, m in nets.items()}, out, paths)
     timing["train_s"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     say("validating the models")
@@ -97,6 +104,7 @@ def learn(
         "budget_s": budget_s,
         "lti": lti_report,
         "ann": {a: read_metadata(out / "metadata.json")["axes"][a]["validation"] for a in axes},
+        "members": members,
         **report,
         "timing_s": {k: round(v, 2) for k, v in timing.items()},
     }
@@ -122,6 +130,32 @@ def _train_within(runs: list, axes: list[str], budget_s: float, workers: int, se
         took = time.perf_counter() - t0
         setup, left = max(0.0, took - share), left - took
     return models
+
+
+def _ensemble_within(
+    runs: list, axes: list[str], budget_s: float, members: int, workers: int, seed: int, bars: bool, say: Progress
+) -> dict[str, list[AxisModel]]:
+    """``members`` networks per axis from the seeds ``seed``, ``seed + 1``, …, a round of the axes at a time, each
+    round within an equal share of what is left of ``budget_s`` (s) less the time the round before took beyond its
+    share (windows, statistics, worker start-up), so that a round that overran shortens the rest and the whole
+    keeps to the budget.
+
+    Why several: the optimizer seeks the reference its models predict best, so it finds where a network errs; the
+    mean of networks from other seeds errs less there (docs/identification.md, Ensembles), and early stopping ends
+    a network's training on an hour of data well before a 20 min budget (docs/results/zoo.md).
+    """
+    nets: dict[str, list[AxisModel]] = {a: [] for a in axes}
+    left, setup = budget_s, 0.0
+    for k in range(members):
+        share = max(1.0, left / (members - k) - setup)
+        if members > 1:
+            say(f"network {k + 1} of {members} per axis (seed {seed + k}) within {share:.0f} s")
+        t0 = time.perf_counter()
+        for axis, model in _train_within(runs, axes, share, workers, seed + k, bars).items():
+            nets[axis].append(model)
+        took = time.perf_counter() - t0
+        setup, left = max(0.0, took - share), left - took
+    return nets
 
 
 def _complete(data: Path) -> bool:

@@ -20,6 +20,7 @@ torch = pytest.importorskip("torch")
 RATE = 400.0
 NET = {"hidden": (24, 16, 8), "history": 40, "batch_size": 256, "threads": 1}
 SMALL = {**NET, "progress": False}
+DIRECTION = [1e-3, 1e-2]  # smoothing velocities of the direction features where a test uses them, m/s
 
 
 # --------------------------------------------------------------------------- a small nonlinear stand-in machine
@@ -74,7 +75,10 @@ def runs() -> list[Run]:
 
 @pytest.fixture(scope="module")
 def trained(runs: list[Run]) -> ann.AxisModel:
-    return ann.AxisModel(epochs=12, lr=3e-3, seed=1, patience=50, **SMALL).fit(runs, "x")
+    # with the (optional) friction-direction features, so that every test of the trained model covers them
+    return ann.AxisModel(epochs=12, lr=3e-3, seed=1, patience=50, direction_velocity_m_s=DIRECTION, **SMALL).fit(
+        runs, "x"
+    )
 
 
 def _linear_part(model: ann.AxisModel, reference: np.ndarray) -> np.ndarray:
@@ -82,7 +86,9 @@ def _linear_part(model: ann.AxisModel, reference: np.ndarray) -> np.ndarray:
     wts = model.numpy_weights()
     w = ann.windows(reference, model.history, model.lag)
     y = (w - w[:, -1:]) @ wts["lin_w"] + wts["lin_b"] + w[:, -1]
-    return y + wts["periodic"].numpy(w) @ wts["per_w"] if wts["per_w"] is not None else y
+    if wts["per_w"] is not None:
+        y = y + wts["periodic"].numpy(w) @ wts["per_w"]
+    return y + wts["direction"].numpy(w) @ wts["dir_w"] if wts["dir_w"] is not None else y
 
 
 # --------------------------------------------------------------------------- structure
@@ -153,10 +159,15 @@ def test_small_ann_learns_the_stand_in_machine(trained: ann.AxisModel, runs: lis
     rms_naive, rms = np.sqrt(np.mean(naive**2)), np.sqrt(np.mean(err**2))
     assert rms < 0.25 * rms_naive
     assert trained.validation_["rms_um"] == pytest.approx(rms * 1e6, rel=1e-9)
-    # the MLP learns what the fixed linear part (normalisation "linear") misses: friction
+    # the fixed linear part (normalisation "linear") holds most of the stand-in's friction through its direction
+    # features; the MLP trained on the rest does not lose it
     lin = [_linear_part(trained, r.reference.r[:, 0]) - r.measured[:, 0] for r in val]
-    assert rms < 0.8 * np.sqrt(np.mean(np.concatenate(lin) ** 2))
-    first, last = trained.history_[0]["val_rms_um"], min(h["val_rms_um"] for h in trained.history_)
+    assert rms < 1.02 * np.sqrt(np.mean(np.concatenate(lin) ** 2))
+    # without them the MLP learns the friction the linear part misses
+    fir = ann.AxisModel(epochs=12, lr=3e-3, seed=1, patience=50, direction_velocity_m_s=[], **SMALL).fit(runs, "x")
+    lin = [_linear_part(fir, r.reference.r[:, 0]) - r.measured[:, 0] for r in val]
+    assert fir.validation_["rms_um"] < 0.8e6 * np.sqrt(np.mean(np.concatenate(lin) ** 2))
+    first, last = fir.history_[0]["val_rms_um"], min(h["val_rms_um"] for h in fir.history_)
     assert last < 0.8 * first
 
 
@@ -206,12 +217,14 @@ def test_the_periodic_features_take_the_periods_of_the_runs_machine(runs: list[R
 
 
 def test_linear_normalisation_holds_the_least_squares_fit(runs: list[Run]):
-    m = ann.AxisModel(epochs=1, seed=0, normalisation="linear", **SMALL).fit(runs[:4], "x")
+    m = ann.AxisModel(epochs=1, seed=0, normalisation="linear", direction_velocity_m_s=DIRECTION, **SMALL)
+    m.fit(runs[:4], "x")
     assert m.net_.periodic == m.periodic and m.periodic.position_m  # periods from the runs' machine file
     train = [r for r in runs[:4] if r.meta["name"] in set(m.meta["train_runs"])]
     w = np.concatenate([ann.windows(r.reference.r[:, 0], 40, 1) for r in train])
     y = np.concatenate([r.measured[:, 0] for r in train]) - w[:, -1]
-    x = np.column_stack([w - w[:, -1:], np.ones(len(w)), m.periodic.numpy(w)])
+    assert m.net_.direction == m.direction and m.direction.velocity_m_s  # the friction-direction features
+    x = np.column_stack([w - w[:, -1:], np.ones(len(w)), m.periodic.numpy(w), m.direction.numpy(w)])
     coef = np.linalg.lstsq(x, y, rcond=None)[0]
     lin = np.concatenate([_linear_part(m, r.reference.r[:, 0]) for r in train]) - w[:, -1]
     # the windows of smooth references are nearly collinear, so compare fits, not coefficients
@@ -220,6 +233,7 @@ def test_linear_normalisation_holds_the_least_squares_fit(runs: list[Run]):
     assert rms_lin < 0.3 * np.sqrt(np.mean(y**2))  # the linear part alone beats the naive predictor by far
     rel = ann.AxisModel(epochs=1, seed=0, normalisation="relative", **SMALL).fit(runs[:4], "x")
     assert not hasattr(rel.net_, "lin_w") and "lin_w" not in rel.net_.state_dict() and rel.net_.periodic is None
+    assert rel.net_.direction is None and "dir_w" not in rel.net_.state_dict()
 
 
 def test_periodic_features_learn_a_position_periodic_error_a_relative_fir_cannot():
@@ -242,6 +256,44 @@ def test_periodic_features_learn_a_position_periodic_error_a_relative_fir_cannot
         ann.PeriodicFeatures((0.0,))
 
 
+def test_direction_features_learn_a_friction_error_a_linear_fir_cannot():
+    """A Coulomb-like error that flips with the direction of motion: the linear part with direction features
+    predicts it, the FIR alone cannot (it is odd in the velocity, not linear in it)."""
+    series = []
+    for seed in range(6):
+        r = _reference(1200, seed)
+        newest = np.concatenate([[r[0]], r[:-1]])
+        v = np.gradient(newest) * 400.0
+        series.append((r, newest - 3e-6 * np.tanh(v / 2e-3)))
+    errs = {}
+    for name, velocities in (("with", DIRECTION), ("without", [])):
+        m = ann.AxisModel(
+            epochs=1, seed=0, normalisation="linear", periodic_position_m=[], direction_velocity_m_s=velocities, **SMALL
+        )
+        m.fit_series(series[:5])
+        errs[name] = np.sqrt(np.mean((_linear_part(m, series[5][0]) - series[5][1]) ** 2))
+    assert errs["without"] > 1e-6 and errs["with"] < 0.25 * errs["without"]
+    feats = ann.DirectionFeatures(tuple(DIRECTION), taps=5, stride=3)
+    assert feats.indices(40).tolist() == [27, 30, 33, 36, 39] and feats.count(40) == 2 * 5
+    w = np.tile(np.arange(40.0) * 1e-3 / 400.0, (2, 1))  # 1 mm/s forward, then backward
+    w[1] *= -1
+    f = feats.numpy(w)
+    np.testing.assert_allclose(f[0], -f[1])
+    np.testing.assert_allclose(f[0, :5], np.tanh(1.0))  # v0 = 1 mm/s at 1 mm/s
+    with pytest.raises(PrecompError, match="positive"):
+        ann.DirectionFeatures((-1e-3,))
+
+
+def test_linear_validation_measures_what_the_direction_features_carry(runs: list[Run]):
+    """The stand-in machine has Coulomb friction: the linear part with direction features errs less on the
+    held-out runs than the FIR alone."""
+    with_ = ann.AxisModel(direction_velocity_m_s=DIRECTION, **SMALL).linear_validation(runs, "x")
+    without = ann.AxisModel(**SMALL).linear_validation(runs, "x")  # ann.toml's default: none
+    assert with_["std_um"] < 0.7 * without["std_um"] and with_["max_um"] >= with_["rms_um"] >= with_["std_um"]
+    with pytest.raises(PrecompError, match="no linear part"):
+        ann.AxisModel(normalisation="relative", **SMALL).linear_validation(runs, "x")
+
+
 # --------------------------------------------------------------------------- files
 
 
@@ -261,6 +313,7 @@ def test_numpy_weights_reproduce_the_torch_model(trained: ann.AxisModel, runs: l
     got = ann.numpy_forward(trained.numpy_weights(), w)
     np.testing.assert_allclose(got, trained.predict_windows(w), rtol=0, atol=1e-12)
     assert trained.numpy_weights()["per_w"] is not None  # the periodic features, in torch and in NumPy
+    assert trained.numpy_weights()["dir_w"] is not None  # and the direction features
     for norm in ("relative", "absolute", "linear_position", "increments"):
         m = ann.AxisModel(epochs=1, seed=0, normalisation=norm, **SMALL).fit(runs[:3], "x")
         np.testing.assert_allclose(ann.numpy_forward(m.numpy_weights(), w), m.predict_windows(w), rtol=0, atol=1e-12)

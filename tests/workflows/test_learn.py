@@ -35,6 +35,34 @@ def test_learn_writes_models_of_its_machine_and_reports_their_errors(learned: tu
         assert set(report["validation"]["ann"][axis]) >= {"mean_um", "std_um"}
     assert len(report["geometries_by_amax"]) == 2  # the test parts' baselines at a_max 1 and 3
     assert report["timing_s"]["train_s"] <= BUDGET_MIN * 60 * 1.25  # within the budget, setup included
+    members = getattr(models.ann["x"], "members", (models.ann["x"],))
+    assert len(members) == report["members"] == 2  # learn's default ensemble, each network loaded
+
+
+def test_ensemble_rounds_share_what_is_left_of_the_budget(monkeypatch) -> None:
+    """Three networks per axis in 30 s: each round gets a third of what is left less the last round's overrun, with
+    its own seed; a round that overran (the first takes 16 s of a fake clock, 6 s beyond its share; the others 1 s
+    beyond theirs) shortens the rounds after it, and the budget still bounds the whole (never a share of 0, which
+    would mean no limit)."""
+    from precomp.workflows import learn as learn_mod
+
+    clock = [0.0]
+    shares: list[tuple[float, int]] = []
+
+    def fake_train(runs, axes, share_s, workers, seed, bars):
+        clock[0] += 16.0 if seed == 7 else share_s + 1.0
+        shares.append((share_s, seed))
+        return {a: f"{a}{seed}" for a in axes}
+
+    monkeypatch.setattr(learn_mod, "_train_within", fake_train)
+    monkeypatch.setattr(learn_mod.time, "perf_counter", lambda: clock[0])
+    got = learn_mod._ensemble_within([], ["x", "y"], 30.0, 3, 2, 7, False, lambda m: None)
+    assert got == {"x": ["x7", "x8", "x9"], "y": ["y7", "y8", "y9"]}
+    # left 14 s after the first: 14 / 2 - 6 = 1 s; then left 12 s: 12 - 1 = 11 s; 16 + 2 + 12 = 30 s in all
+    assert shares == [(10.0, 7), (1.0, 8), (11.0, 9)] and clock[0] == 30.0
+    clock[0], shares[:] = 0.0, []
+    assert learn_mod._ensemble_within([], ["x"], 10.0, 3, 2, 7, False, lambda m: None) == {"x": ["x7", "x8", "x9"]}
+    assert [s for s, _ in shares][1:] == [1.0, 1.0]  # the first overran all of it: the rest get the 1 s floor
 
 
 def test_learn_reuses_a_complete_data_set(learned: tuple[Path, dict], tmp_path: Path, capsys) -> None:
@@ -61,3 +89,6 @@ def test_learn_refuses_another_machines_data_and_an_external_machine_without_dat
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "precomp excite" in err[0]
     assert not (tmp_path / "n" / "lti.json").exists()
+    assert main(["learn", "-o", str(tmp_path / "k"), "--members", "0", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--members" in err[0]
