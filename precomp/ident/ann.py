@@ -657,13 +657,8 @@ class AxisModel:
         train = _Samples([series[k] for k in train_idx], self.history, self.lag)
         val = _Samples([series[k] for k in val_idx], self.history, self.lag)
         net = self._new_net()
-        lin_w, lin_b, feat_w = _least_squares_linear(train, self.history, net.periodic, net.direction)
-        coef = np.concatenate([lin_w, [lin_b], feat_w])
-        view, err = val.window_view(), np.empty(len(val))
-        for a in range(0, len(val), 65536):
-            w = view[val.starts[a : a + 65536]]
-            err[a : a + 65536] = _linear_regressors(w, net.periodic, net.direction) @ coef + w[:, -1]
-        err -= val.target
+        _fit_linear_part(net, train, self.history)
+        err = _linear_predict(net, val) + val.seq[val.starts + self.history - 1] - val.target
         return {
             "std_um": float(err.std() * 1e6),
             "rms_um": float(np.sqrt(np.mean(err**2)) * 1e6),
@@ -736,14 +731,7 @@ class AxisModel:
         if net.relative:
             y = y - train.seq[train.starts[pick] + self.history - 1]
         if net.linear:
-            lin_w, lin_b, feat_w = _least_squares_linear(train, self.history, net.periodic, net.direction)
-            net.lin_w.copy_(torch.as_tensor(lin_w))
-            net.lin_b.fill_(lin_b)
-            n_per = net.periodic.count(self.history) if net.periodic is not None else 0
-            if net.periodic is not None:
-                net.per_w.copy_(torch.as_tensor(feat_w[:n_per]))
-            if net.direction is not None:
-                net.dir_w.copy_(torch.as_tensor(feat_w[n_per:]))
+            _fit_linear_part(net, train, self.history)
             y = y - _linear_regressors(windows_m, net.periodic, net.direction) @ _linear_coef(net)
         w = _mlp_inputs(windows_m, net.relative, net.position, net.increments)
         in_offset, in_scale = w.mean(axis=0), w.std(axis=0)
@@ -1182,6 +1170,20 @@ def _least_squares_linear(
     gram_s[np.diag_indices_from(gram_s)] += ridge
     coef = np.linalg.solve(gram_s, rhs / scale) / scale
     return coef[:history], float(coef[history]), coef[history + 1 :]
+
+
+def _fit_linear_part(net: Any, train: _Samples, history: int) -> None:
+    """Fit the net's fixed linear part (:func:`_least_squares_linear`) on ``train`` and store it in its buffers."""
+    import torch
+
+    lin_w, lin_b, feat_w = _least_squares_linear(train, history, net.periodic, net.direction)
+    net.lin_w.copy_(torch.as_tensor(lin_w))
+    net.lin_b.fill_(lin_b)
+    n_per = net.periodic.count(history) if net.periodic is not None else 0
+    if net.periodic is not None:
+        net.per_w.copy_(torch.as_tensor(feat_w[:n_per]))
+    if net.direction is not None:
+        net.dir_w.copy_(torch.as_tensor(feat_w[n_per:]))
 
 
 def _linear_coef(net: Any) -> np.ndarray:
