@@ -32,8 +32,9 @@ def results(title: str, description: str, command: str, records: list[dict[str, 
 
 def write_results(folder: Path, name: str, result: dict[str, Any]) -> Path:
     """Write ``result`` as ``folder/name`` (docs/results/ format, rendered by render_results.py) through a temporary
-    file, so that a crash never leaves half a file there; returns the path."""
+    file, so that a crash never leaves half a file there (the folder is made if missing); returns the path."""
     path = Path(folder) / name
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(result, indent=1, ensure_ascii=False) + "\n")
     tmp.replace(path)

@@ -1,9 +1,11 @@
 """Time the reference optimization: stage 1 at N points, stage 2 at M samples (median of several runs).
 
 Usage: python scripts/bench_optimize.py [--stage 1|2|all] [--points 1000] [--runs 3] [--part PART.svg]
-       [--model lti.json] [--samples 1000] [--ann-dir models] [--train-epochs 15] [--seed 0]
-       [--solver ipopt|sqp] [--against REV] [--json]
+       [--model lti.json [--against-model other.json]] [--samples 1000] [--ann-dir models] [--train-epochs 15]
+       [--seed 0] [--solver ipopt|sqp] [--against REV] [--json]
 
+``--against-model FILE`` times stage 1 with a second LTI model in the same runs (interleaved) and gives the ratio of
+its median to ``--model``'s (``"against_model_s"``, ``"against_model_ratio"`` in the JSON).
 ``--against REV`` runs REV's own copy of this benchmark in a temporary git worktree of REV, in the same
 invocation right after this revision's, and reports each stage's speed-up (REV's median seconds / this one's) and
 stage 2's cost ratio (this revision's predicted cost Σ‖γ − Ξ̄‖² over REV's, at --samples), so a speed claim is a
@@ -61,35 +63,47 @@ def load_model(path: str | None) -> tuple[Any, str]:
 
 
 def bench_stage1(args: argparse.Namespace) -> dict[str, Any]:
-    """Stage-1 solve time at ``args.points`` points; prints one line per run and a summary."""
+    """Stage-1 solve time at ``args.points`` points; prints one line per run and a summary. With
+    ``args.against_model`` each run also solves with that LTI model right after, and the summary has its median and
+    the ratio (its seconds over ``args.model``'s)."""
     from precomp.geometry import load_part
     from precomp.machine import load_machine
     from precomp.optimize.problem import ContourProblem
     from precomp.optimize.stage1 import solve_stage1
 
-    model, model_name = load_model(args.model)
+    models = [load_model(args.model)] + ([load_model(args.against_model)] if args.against_model else [])
     limits = load_machine().limits
     contour = load_part(args.part, limits=limits).contours[0]
     problem = ContourProblem.create(contour, limits, args.amax, args.vmax, args.tol_um * 1e-6)
-    print(f"stage 1: {args.part} ({contour.length * 1e3:.1f} mm), model: {model_name}, N = {args.points}")
-    walls, cpus = [], []
-    result = None
+    names = " against ".join(f"{name} ({model.A.shape[0]} states)" for model, name in models)
+    print(f"stage 1: {args.part} ({contour.length * 1e3:.1f} mm), model: {names}, N = {args.points}")
+    walls: list[list[float]] = [[] for _ in models]
+    cpus: list[list[float]] = [[] for _ in models]
+    results: list[Any] = [None for _ in models]
     for i in range(args.runs):
-        load = os.getloadavg()[0]
-        w0, c0 = time.perf_counter(), time.process_time()
-        result = solve_stage1(problem, model, n_points=args.points)
-        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
-        walls.append(wall)
-        cpus.append(cpu)
-        print(
-            f"  run {i + 1}: {wall:.2f} s wall, {cpu:.2f} s CPU, {result.iterations} IPOPT iterations, "
-            f"T = {result.T_s:.4f} s, max deviation {result.max_deviation_m * 1e6:.2f} µm (load {load:.1f})"
-        )
-    summary = {"stage1_wall_s": statistics.median(walls), "stage1_cpu_s": statistics.median(cpus)}
+        for k, (model, name) in enumerate(models):  # interleaved, so that both see the same machine load
+            load = os.getloadavg()[0]
+            w0, c0 = time.perf_counter(), time.process_time()
+            results[k] = result = solve_stage1(problem, model, n_points=args.points)
+            walls[k].append(time.perf_counter() - w0)
+            cpus[k].append(time.process_time() - c0)
+            print(
+                f"  run {i + 1} ({name}): {walls[k][-1]:.2f} s wall, {cpus[k][-1]:.2f} s CPU, {result.iterations} "
+                f"IPOPT iterations, T = {result.T_s:.4f} s, max deviation {result.max_deviation_m * 1e6:.2f} µm "
+                f"(load {load:.1f})"
+            )
+    summary = {"stage1_wall_s": statistics.median(walls[0]), "stage1_cpu_s": statistics.median(cpus[0])}
     print(
         f"stage 1 seconds at N = {args.points}: {summary['stage1_wall_s']:.2f} (median wall of {args.runs}), "
-        f"{summary['stage1_cpu_s']:.2f} CPU; T = {result.T_s:.4f} s"
+        f"{summary['stage1_cpu_s']:.2f} CPU; T = {results[0].T_s:.4f} s"
     )
+    if len(models) > 1:
+        summary["stage1_against_model_wall_s"] = statistics.median(walls[1])
+        summary["stage1_against_model_ratio"] = summary["stage1_against_model_wall_s"] / summary["stage1_wall_s"]
+        print(
+            f"stage 1 with {models[1][1]}: {summary['stage1_against_model_wall_s']:.2f} s (median wall), "
+            f"{summary['stage1_against_model_ratio']:.2f}x {models[0][1]}'s; T = {results[1].T_s:.4f} s"
+        )
     return summary
 
 
@@ -225,6 +239,11 @@ def _ratios(args: argparse.Namespace, this: dict[str, Any], against: dict[str, A
     out: dict[str, Any] = {}
     if "stage1_wall_s" in this:
         out["stage1"] = {"this_s": this["stage1_wall_s"]}
+        if "stage1_against_model_wall_s" in this:
+            out["stage1"] |= {
+                "against_model_s": this["stage1_against_model_wall_s"],
+                "against_model_ratio": this["stage1_against_model_ratio"],
+            }
         if against is not None and against.get("stage1_s"):
             out["stage1"] |= {"against_s": against["stage1_s"], "speedup": against["stage1_s"] / this["stage1_wall_s"]}
     m = args.samples
@@ -251,6 +270,11 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--part", default="geometries/letter_r.svg")
     parser.add_argument("--model", default="models/lti.json", help="LTI model JSON (toy loop if missing)")
+    parser.add_argument(
+        "--against-model",
+        metavar="FILE",
+        help="also time stage 1 with this LTI model JSON, interleaved, and give the ratio",
+    )
     parser.add_argument("--amax", type=float, default=1.0, help="output acceleration limit, m/s²")
     parser.add_argument("--vmax", type=float, default=1.5, help="output velocity limit, m/s")
     parser.add_argument("--tol-um", type=float, default=20.0, help="tolerance μ, µm")

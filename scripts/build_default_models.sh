@@ -12,6 +12,8 @@ seed=${SEED:-0}
 export OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 
 precomp collect -o "$data" --minutes 300 --seed "$seed" --workers 2
+# --order 4: the order every shipped result was measured with (identify now chooses the order from the data, 8 on
+# these data; docs/identification.md "The LTI model's order" has what that changes)
 precomp identify "$data" -o "$models/lti.json" --order 4
 precomp train "$data" -o "$models" --seed "$seed" --threads 1 --workers 2 --members 3
 precomp validate-models --models "$models" --data "$data"

@@ -43,7 +43,13 @@ def _register_identify(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("data", nargs="+", type=Path, metavar="DATA", help="MCAP run logs or directories of them")
     p.add_argument("-o", "--output", type=Path, required=True, help="model file to write (e.g. models/lti.json)")
-    p.add_argument("--order", type=int, default=None, help="state dimension (default 4)")
+    p.add_argument(
+        "--order",
+        type=int,
+        default=None,
+        help="state dimension (default: chosen from the data by the held-out error of each of lti.toml [order]'s "
+        "candidates)",
+    )
     p.add_argument("--horizon", type=int, default=None, help="past/future block rows in samples (default 20)")
     check.add_machine_option(p, "the one recorded in the runs")
     p.add_argument("--feedthrough", action="store_true", help="estimate a direct feedthrough D (default D = 0)")
@@ -118,6 +124,13 @@ def format_report(report: dict[str, Any]) -> str:
         )
     gain = "; ".join(" ".join(f"{v:.5f}" for v in row) for row in report["dc_gain"])
     lines.append(f"DC gain: [{gain}]  (max deviation from I {report['dc_gain_error']:.2e})")
+    chosen = report.get("order_selection")
+    if chosen:
+        tried = "; ".join(f"{n}: " + " / ".join(f"{v:.2f}" for v in rms) for n, rms in chosen["holdout_rms_um"].items())
+        lines.append(
+            f"order {chosen['chosen']} chosen: free-run error on {chosen['holdout_runs']} held-out runs, um RMS per "
+            f"axis, by order: {tried} (the smallest within {100 * chosen['select_rtol']:g} % of the best)"
+        )
     lines.append("free-run simulation error on the data:")
     for axis, f in report.get("fit", {}).items():
         lines.append(f"  {axis}: {f['rms_um']:.3f} um RMS, fit {f['fit_percent']:.4f} %")

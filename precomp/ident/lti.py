@@ -1,8 +1,12 @@
 """Closed-loop LTI model of the machine, reference -> measured position, by subspace identification.
 
 The paper (§3.1) models the closed loop as a continuous-time state-space model
-``dz/dt = A z + B r``, ``gamma = C z + D r`` with a 4-state hidden ``z``, identified with MATLAB's
-n4sid. Here:
+``dz/dt = A z + B r``, ``gamma = C z + D r`` with a 4-state hidden ``z`` (chosen "empirically, noting that
+increasing the model order further has diminishing returns"), identified with MATLAB's n4sid. Here:
+
+0. **The order** is chosen by that rule on each machine's data unless it is given: each candidate of
+   ``lti.toml [order]`` is identified on the runs less a held-out share and the smallest one whose free-run
+   error on the held-out runs is within a tolerance of the best is kept (:meth:`SubspaceIdentifier.select_order`).
 
 1. **PO-MOESP** (past-outputs MOESP, Verhaegen 1994) estimates the extended observability matrix,
    hence A and C, from the R factor of the block-Hankel data matrix ``[U_f; U_p; Y_p; Y_f]``.
@@ -461,6 +465,13 @@ class StreamedR:
         self.R = np.linalg.qr(np.vstack([self.R, rows]), mode="r")
         self.rows += rows.shape[0]
 
+    def merged(self, other: StreamedR) -> StreamedR:
+        """The R factor of both matrices' rows together (R^T R of the two added), without their rows."""
+        both = StreamedR(self.R.shape[1])
+        both.add(np.vstack([self.R, other.R]))
+        both.rows = self.rows + other.rows
+        return both
+
 
 def _hankel_rows(u: np.ndarray, y: np.ndarray, p: int, f: int, a: int, b: int) -> np.ndarray:
     """Rows j = a..b-1 of the transposed block-Hankel matrix ``[U_f; U_p; Y_p; Y_f]^T``.
@@ -483,12 +494,22 @@ def _hankel_rows(u: np.ndarray, y: np.ndarray, p: int, f: int, a: int, b: int) -
 
 @dataclass(frozen=True)
 class SubspaceSettings:
-    """``lti.toml [subspace]``: state dimension, Hankel block rows (samples), feedthrough, rows per QR update."""
+    """``lti.toml [subspace]``: Hankel block rows (samples), feedthrough, rows per QR update."""
 
-    order: int
     horizon: int
     feedthrough: bool
     chunk_rows: int
+
+
+@dataclass(frozen=True)
+class OrderSettings:
+    """``lti.toml [order]``: the state dimensions tried, the held-out share of runs and its seed, the tolerance of
+    the rule that keeps the smallest order within ``select_rtol`` of the best held-out error."""
+
+    candidates: tuple[int, ...]
+    holdout_fraction: float
+    seed: int
+    select_rtol: float
 
 
 @dataclass(frozen=True)
@@ -514,6 +535,7 @@ class LTISettings:
     """All of ``lti.toml``: the defaults of :class:`SubspaceIdentifier`."""
 
     subspace: SubspaceSettings
+    order: OrderSettings
     refine: RefineSettings
     checks: CheckSettings
 
@@ -524,9 +546,13 @@ class LTISettings:
 
     def validate(self) -> None:
         """Refuse values that cannot work, in one line (the identifier checks its own values again)."""
-        sub = self.subspace
-        if sub.order < 1 or sub.horizon <= sub.order or sub.chunk_rows < 1:
-            raise PrecompError("lti.toml [subspace]: need order >= 1, horizon > order and chunk_rows >= 1")
+        sub, order = self.subspace, self.order
+        if sub.horizon < 2 or sub.chunk_rows < 1:
+            raise PrecompError("lti.toml [subspace]: need horizon >= 2 and chunk_rows >= 1")
+        if not order.candidates or any(not 1 <= n < sub.horizon for n in order.candidates):
+            raise PrecompError(f"lti.toml [order]: candidates must be between 1 and horizon - 1 ({sub.horizon - 1})")
+        if not 0 < order.holdout_fraction < 1 or order.select_rtol < 0:
+            raise PrecompError("lti.toml [order]: need 0 < holdout_fraction < 1 and select_rtol >= 0")
         if self.refine.max_samples < 1 or self.refine.max_nfev < 1 or not self.refine.max_time_s > 0:
             raise PrecompError("lti.toml [refine]: max_samples, max_nfev and max_time_s must be positive")
         if not 0 < self.checks.warn_dc_gain <= self.checks.max_dc_gain:
@@ -541,15 +567,18 @@ DEFAULTS = LTISettings.load()
 class SubspaceIdentifier:
     """PO-MOESP identification of a closed loop from (reference, measured position) runs.
 
-    ``order``: state dimension; ``horizon``: past = future block rows (samples, > order);
+    ``order``: state dimension, or None: the smallest of ``order_candidates`` whose free-run error on the held-out
+    runs (``holdout_fraction`` of them, drawn with ``order_seed``) is within ``select_rtol`` of the best candidate's
+    (:meth:`select_order`); ``horizon``: past = future block rows (samples, > order);
     ``feedthrough``: estimate D (else D = 0); ``refine``: output-error refinement on at most
     ``refine_max_samples`` samples (whole runs from their start), ``refine_max_nfev`` residual
     evaluations and ``refine_max_time_s`` seconds (then the best parameters so far are kept);
     ``chunk_rows``: Hankel rows per QR update. Defaults: ``precomp/ident/lti.toml``.
-    After :meth:`fit`: ``model_`` (an :class:`LTIModel`), ``singular_values_`` and ``timing_`` (s).
+    After :meth:`fit`: ``model_`` (an :class:`LTIModel`), ``singular_values_``, ``timing_`` (s) and, where the
+    order was chosen, ``order_selection_`` (also in the model's report).
     """
 
-    order: int = DEFAULTS.subspace.order
+    order: int | None = None
     horizon: int = DEFAULTS.subspace.horizon
     feedthrough: bool = DEFAULTS.subspace.feedthrough
     refine: bool = DEFAULTS.refine.enabled
@@ -559,20 +588,35 @@ class SubspaceIdentifier:
     chunk_rows: int = DEFAULTS.subspace.chunk_rows
     warn_dc_gain: float = DEFAULTS.checks.warn_dc_gain
     max_dc_gain: float = DEFAULTS.checks.max_dc_gain
+    order_candidates: tuple[int, ...] = DEFAULTS.order.candidates
+    holdout_fraction: float = DEFAULTS.order.holdout_fraction
+    order_seed: int = DEFAULTS.order.seed
+    select_rtol: float = DEFAULTS.order.select_rtol
     progress: bool = False
 
     def _check(self) -> None:
-        if self.order < 1:
+        if self.order is not None and self.order < 1:
             raise PrecompError(f"order must be at least 1, got {self.order}")
-        if self.horizon <= self.order:
+        if self.order is None and not self._candidates():
+            raise PrecompError(
+                f"no candidate order between 1 and horizon - 1 ({self.horizon - 1}): {list(self.order_candidates)}"
+            )
+        if self.order is not None and self.horizon <= self.order:
             raise PrecompError(f"horizon ({self.horizon}) must exceed the order ({self.order})")
         if self.chunk_rows < 1:
             raise PrecompError("chunk_rows must be positive")
+
+    def _candidates(self) -> list[int]:
+        """The candidate orders that the horizon can resolve (1 ≤ n < horizon), ascending."""
+        return sorted({n for n in self.order_candidates if 1 <= n < self.horizon})
 
     # ---- steps, public so that tests and benchmarks can use them one by one
 
     def r_factor(self, pairs: Sequence[Pair]) -> StreamedR:
         """Accumulate the R factor of the block-Hankel matrix over all runs (block-wise QR)."""
+        return self._enough(self._hankel_r(pairs))
+
+    def _hankel_r(self, pairs: Sequence[Pair]) -> StreamedR:
         k = self.horizon
         nu, ny = pairs[0][0].shape[1], pairs[0][1].shape[1]
         acc = StreamedR(2 * k * (nu + ny))
@@ -580,6 +624,10 @@ class SubspaceIdentifier:
             rows = u.shape[0] - 2 * k + 1
             for a, b in _chunks(max(rows, 0), self.chunk_rows):
                 acc.add(_hankel_rows(u, y, k, k, a, b))
+        return acc
+
+    def _enough(self, acc: StreamedR) -> StreamedR:
+        k = self.horizon
         if acc.rows < acc.R.shape[1]:
             raise PrecompError(
                 f"too little data: {acc.rows} Hankel columns for {acc.R.shape[1]} rows "
@@ -587,9 +635,11 @@ class SubspaceIdentifier:
             )
         return acc
 
-    def observability(self, R: np.ndarray, nu: int, ny: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(A, C, all singular values) from the R factor by PO-MOESP."""
-        k, n = self.horizon, self.order
+    def observability(
+        self, R: np.ndarray, nu: int, ny: int, order: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A, C, all singular values) from the R factor by PO-MOESP, for ``order`` states (default ``self.order``)."""
+        k, n = self.horizon, order if order is not None else self.order
         L = R.T  # H = L Q^T, lower triangular
         i1, i2 = k * nu, k * nu + k * (nu + ny)
         L32 = L[i2:, i1:i2]
@@ -670,12 +720,55 @@ class SubspaceIdentifier:
                 raise PrecompError("dt_s is required when identifying from arrays")
             rate = 1.0 / dt_s
         dt = 1.0 / rate
+        ny = pairs[0][1].shape[1]
+        if self.order is None:
+            acc, order, selection = self.select_order(pairs)
+        else:
+            acc, order, selection = self.r_factor(pairs), self.order, None
+        t_select = time.perf_counter() - t_start
+        A, B, C, D, s, notes, t_subspace, subspace_rms, refine_info = self._estimate(acc, pairs, order)
+        Ac, Bc = d2c(A, B, dt)
+        ax = tuple(axes) if axes is not None else (run_axes or _default_axes(ny))
+        model = LTIModel(Ac, Bc, C, D, dt, ax, tuple(s[: min(len(s), 4 * order + 8)]))
+        rms = _rms_errors(*model.discretize(rate), pairs)
+        report = {
+            "method": "PO-MOESP + output-error refinement" if self.refine else "PO-MOESP",
+            "horizon": self.horizon,
+            "feedthrough": self.feedthrough,
+            "n_runs": len(pairs),
+            "n_samples": int(sum(u.shape[0] for u, _ in pairs)),
+            "hankel_columns": acc.rows,
+            "fit": _fit_table(rms, pairs, model.axes),
+            "subspace_rms_um": [float(e * 1e6) for e in (subspace_rms or rms)[0]],
+            "refine": refine_info,
+            **({} if selection is None else {"order_selection": selection}),
+        }
+        # kept out of the model file, which should not change between identical rebuilds
+        self.timing_ = {"subspace_s": t_subspace, "refine_s": refine_info.pop("time_s", 0.0)}
+        if selection is not None:
+            self.timing_["order_selection_s"] = t_select
+        self.timing_["total_s"] = time.perf_counter() - t_start
+        self.order_selection_ = selection
+        model = LTIModel(Ac, Bc, C, D, dt, model.axes, model.singular_values, report)
+        for note in notes:
+            warnings.warn(note, stacklevel=2)
+        report["warnings"] = notes + _check_model(model, self.warn_dc_gain, self.max_dc_gain)
+        self.model_ = model
+        self.singular_values_ = s
+        return model
+
+    def _estimate(self, acc: StreamedR, pairs: Sequence[Pair], order: int) -> tuple[Any, ...]:
+        """(A, B, C, D) of ``order`` states in discrete time from the R factor ``acc`` of ``pairs``, with the
+        singular values, the stabilisation notes, the subspace step's seconds, the subspace model's free-run error
+        (before the refinement; None without it) and the refinement's report."""
+        import time
+
+        t0 = time.perf_counter()
         nu, ny = pairs[0][0].shape[1], pairs[0][1].shape[1]
-        acc = self.r_factor(pairs)
-        A, C, s = self.observability(acc.R, nu, ny)
+        A, C, s = self.observability(acc.R, nu, ny, order)
         A, notes = self.stabilize(A)
         B, D = self.input_matrices(A, C, pairs)
-        t_subspace = time.perf_counter() - t_start
+        t_subspace = time.perf_counter() - t0
         subspace_rms = _rms_errors(A, B, C, D, pairs) if self.refine else None
         refine_info: dict[str, Any] = {"enabled": bool(self.refine)}
         if self.refine:
@@ -691,31 +784,44 @@ class SubspaceIdentifier:
                 self.refine_max_time_s,
             )
             refine_info["enabled"] = True
-        Ac, Bc = d2c(A, B, dt)
-        ax = tuple(axes) if axes is not None else (run_axes or _default_axes(ny))
-        model = LTIModel(Ac, Bc, C, D, dt, ax, tuple(s[: min(len(s), 4 * self.order + 8)]))
-        rms = _rms_errors(*model.discretize(rate), pairs)
+        return A, B, C, D, s, notes, t_subspace, subspace_rms, refine_info
+
+    def select_order(self, pairs: Sequence[Pair]) -> tuple[StreamedR, int, dict[str, Any]]:
+        """Choose the state dimension from the data: each of ``order_candidates`` below the horizon identified on
+        the runs less the held-out ones, its free-run error (µm RMS per axis) on the held-out runs; the smallest
+        candidate within ``select_rtol`` of the best error (RMS over the axes) is chosen.
+
+        Returns the R factor of all runs (the two parts' merged, so the data are read once), the order and the
+        selection's report. Needs at least two runs (whole runs are held out, as they start at rest).
+        """
+        from precomp.ident.ann import split_runs
+
+        if len(pairs) < 2:
+            raise PrecompError(
+                f"choosing the model order holds out whole runs: need at least 2 runs, got {len(pairs)} "
+                "(or give the order, --order N)"
+            )
+        fit_idx, held_idx = split_runs(len(pairs), self.holdout_fraction, self.order_seed)
+        fit = [pairs[i] for i in fit_idx]
+        held = [pairs[i] for i in held_idx]
+        acc_fit = self._enough(self._hankel_r(fit))
+        errors: dict[int, np.ndarray] = {}
+        for n in self._candidates():
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # a candidate's stabilisation notes; the chosen one's are reported
+                A, B, C, D, *_ = self._estimate(acc_fit, fit, n)
+            errors[n] = _rms_errors(A, B, C, D, held)[0]
+        score = {n: float(np.sqrt(np.mean(e**2))) for n, e in errors.items()}
+        best = min(score.values())
+        chosen = min(n for n, v in score.items() if v <= best * (1.0 + self.select_rtol))
         report = {
-            "method": "PO-MOESP + output-error refinement" if self.refine else "PO-MOESP",
-            "horizon": self.horizon,
-            "feedthrough": self.feedthrough,
-            "n_runs": len(pairs),
-            "n_samples": int(sum(u.shape[0] for u, _ in pairs)),
-            "hankel_columns": acc.rows,
-            "fit": _fit_table(rms, pairs, model.axes),
-            "subspace_rms_um": [float(e * 1e6) for e in (subspace_rms or rms)[0]],
-            "refine": refine_info,
+            "chosen": chosen,
+            "candidates": sorted(score),
+            "holdout_runs": len(held),
+            "holdout_rms_um": {str(n): [float(v * 1e6) for v in e] for n, e in errors.items()},
+            "select_rtol": self.select_rtol,
         }
-        # kept out of the model file, which should not change between identical rebuilds
-        self.timing_ = {"subspace_s": t_subspace, "refine_s": refine_info.pop("time_s", 0.0)}
-        self.timing_["total_s"] = time.perf_counter() - t_start
-        model = LTIModel(Ac, Bc, C, D, dt, model.axes, model.singular_values, report)
-        for note in notes:
-            warnings.warn(note, stacklevel=2)
-        report["warnings"] = notes + _check_model(model, self.warn_dc_gain, self.max_dc_gain)
-        self.model_ = model
-        self.singular_values_ = s
-        return model
+        return acc_fit.merged(self._hankel_r(held)), chosen, report
 
 
 def identify(data: Any, dt_s: float | None = None, **options: Any) -> LTIModel:

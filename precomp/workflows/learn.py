@@ -165,14 +165,19 @@ def _complete(data: Path) -> bool:
 
 
 def _identify(runs: list, paths: list[Path], out: Path) -> dict[str, Any]:
-    """Identify, save and summarise the LTI model: free-run error per axis (µm RMS) and the fit's poles."""
+    """Identify (the order chosen from the data), save and summarise the LTI model: free-run error per axis (µm RMS),
+    its order and, where chosen, the held-out error of each candidate order."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the fit report lists them
         model = SubspaceIdentifier(progress=False).fit(runs)
     model = model.with_meta(**model_metadata(machine_of_runs(runs), paths))
     model.save(out)
     fit = model.fit_report()
-    return {"rms_um": {a: f["rms_um"] for a, f in fit.get("fit", {}).items()}, "order": fit["order"]}
+    return {
+        "rms_um": {a: f["rms_um"] for a, f in fit.get("fit", {}).items()},
+        "order": fit["order"],
+        **({"order_selection": fit["order_selection"]} if "order_selection" in fit else {}),
+    }
 
 
 def _validate(folder: Path, machine: Machine, paths: list[Path], bars: bool) -> dict[str, Any]:

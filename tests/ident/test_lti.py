@@ -118,8 +118,8 @@ def test_runs_as_run_objects(true_model):
 
 def test_refinement_does_not_hurt(true_model):
     runs = make_runs(true_model, [3000], 1e-5, seed=5)
-    plain = lti.SubspaceIdentifier(refine=False).fit(runs, dt_s=1 / RATE)
-    refined = lti.SubspaceIdentifier(refine=True, refine_max_time_s=10).fit(runs, dt_s=1 / RATE)
+    plain = lti.SubspaceIdentifier(order=4, refine=False).fit(runs, dt_s=1 / RATE)
+    refined = lti.SubspaceIdentifier(order=4, refine=True, refine_max_time_s=10).fit(runs, dt_s=1 / RATE)
     assert refined.report["refine"]["cost_ratio"] <= 1.0
     for axis in ("x", "y"):
         assert refined.report["fit"][axis]["rms_um"] <= plain.report["fit"][axis]["rms_um"] * 1.001
@@ -129,9 +129,13 @@ def test_bad_data_is_refused(true_model):
     runs = make_runs(true_model, [2000], 1e-6, seed=6)
     u, y = runs[0]
     with pytest.raises(PrecompError, match="DC gain"):
-        lti.SubspaceIdentifier().fit([(u, 3 * y)], dt_s=1 / RATE)
+        lti.SubspaceIdentifier(order=4).fit([(u, 3 * y)], dt_s=1 / RATE)
     with pytest.raises(PrecompError, match="too little data"):
-        lti.SubspaceIdentifier(horizon=20).fit([(u[:60], y[:60])], dt_s=1 / RATE)
+        lti.SubspaceIdentifier(order=4, horizon=20).fit([(u[:60], y[:60])], dt_s=1 / RATE)
+    with pytest.raises(PrecompError, match="at least 2 runs"):
+        lti.SubspaceIdentifier().fit(runs, dt_s=1 / RATE)  # the order is chosen on held-out runs
+    with pytest.raises(PrecompError, match="no candidate order"):
+        lti.SubspaceIdentifier(horizon=4, order_candidates=(4, 6)).fit(runs, dt_s=1 / RATE)
     with pytest.raises(PrecompError, match="horizon"):
         lti.SubspaceIdentifier(order=4, horizon=4).fit(runs, dt_s=1 / RATE)
     with pytest.raises(PrecompError, match="dt_s"):
@@ -169,7 +173,7 @@ def test_simulate_matches_plain_recursion(true_model):
 
 def test_save_load_round_trip(tmp_path, true_model):
     runs = make_runs(true_model, [3000], 1e-6, seed=9)
-    model = lti.SubspaceIdentifier().fit(runs, dt_s=1 / RATE).with_meta(machine="m", preset_hash="abc")
+    model = lti.SubspaceIdentifier(order=4).fit(runs, dt_s=1 / RATE).with_meta(machine="m", preset_hash="abc")
     path = model.save(tmp_path / "models" / "lti.json")
     assert [p.name for p in path.parent.iterdir()] == ["lti.json"]  # no temporary file left
     back = lti.LTIModel.load(path)
@@ -262,3 +266,65 @@ def test_emps_free_run_error_within_15_um(tmp_path, capsys, emps_dir):
     assert report["fit"]["x"]["rms_um"] == pytest.approx(rms * 1e6, rel=1e-6)
     assert report["meta"]["dataset_hash"] == mio.dataset_hash([run_path])
     np.testing.assert_allclose(model.dc_gain(), [[1.0]], atol=1e-3)
+
+
+# --------------------------------------------------------------------------- the order, chosen from the data
+
+
+def eight_state_system() -> lti.LTIModel:
+    """The example loops, each followed by its own 2nd-order sensor/filter lag (60 Hz / ζ 0.5 and 45 Hz / ζ 0.7):
+    eight states, two axes of four, as a closed loop with a PID and a filtered measurement has."""
+    base = lti.example_system(RATE)
+    A = np.zeros((8, 8))
+    B = np.zeros((8, 2))
+    C = np.zeros((2, 8))
+    A[:4, :4], B[:4] = base.A, base.B
+    for k, (f_hz, zeta) in enumerate(((60.0, 0.5), (45.0, 0.7))):
+        w, i = 2 * np.pi * f_hz, 4 + 2 * k
+        A[i, i + 1] = 1.0
+        A[i + 1, i : i + 2] = [-w * w, -2 * zeta * w]
+        A[i + 1, :4] = w * w * base.C[k]  # the lag's input is the loop's output
+        C[k, i] = 1.0
+    return lti.LTIModel(A, B, C, np.zeros((2, 2)), 1 / RATE)
+
+
+def broadband_runs(model: lti.LTIModel, lengths: list[int], noise_m: float, seed: int) -> list:
+    """References low-passed at 50 Hz (~2 mm std), so that the lags show in the data."""
+    rng = np.random.default_rng(seed)
+    b, a = butter(2, 50.0 / (RATE / 2))
+    runs = []
+    for n in lengths:
+        u = lfilter(b, a, rng.normal(size=(n, 2)), axis=0) * 0.002 + rng.uniform(-0.1, 0.1, size=2)
+        u[:5] = u[5]  # at rest at the start, as identification runs are
+        runs.append((u, model.simulate(u, RATE) + rng.normal(size=(n, 2)) * noise_m))
+    return runs
+
+
+#: candidates 4-10 on held-out runs, the refinement bounded (the test's runs need few evaluations)
+CHOOSE = lti.SubspaceIdentifier(order_candidates=(4, 6, 8, 10), holdout_fraction=0.4, refine_max_nfev=20)
+
+
+def test_the_order_is_chosen_on_held_out_runs(true_model):
+    # the example loop has 4 states: the larger candidates fit the held-out runs no better, so 4 is kept
+    runs = make_runs(true_model, [3000, 2500, 2000, 2200, 1800], 1e-5, seed=11)
+    ident = lti.SubspaceIdentifier(order_candidates=(2, 4, 6), holdout_fraction=0.4, refine_max_nfev=20)
+    model = ident.fit(runs, dt_s=1 / RATE)
+    sel = model.report["order_selection"]
+    assert model.order == sel["chosen"] == 4 and sel["candidates"] == [2, 4, 6] and sel["holdout_runs"] == 2
+    err = {int(n): np.sqrt(np.mean(np.square(v))) for n, v in sel["holdout_rms_um"].items()}
+    assert err[2] > 3 * err[4]  # too few states miss the dynamics on runs they never saw
+    assert err[6] > err[4] / (1 + ident.select_rtol)  # and more states did not buy more than the tolerance
+    # an eight-state closed loop: 4 states err many times more on the held-out runs, and 8 is chosen
+    eight = eight_state_system()
+    runs = broadband_runs(eight, [3000, 2500, 2000, 2200, 1800], 1e-7, seed=12)
+    model = CHOOSE.fit(runs, dt_s=1 / RATE)
+    sel = model.report["order_selection"]
+    err = {int(n): np.sqrt(np.mean(np.square(v))) for n, v in sel["holdout_rms_um"].items()}
+    assert model.order == sel["chosen"] == 8, err
+    assert err[4] > 5 * err[8]
+    # the same data and seed choose the same way; an order given is used as it is
+    again = CHOOSE.fit(runs, dt_s=1 / RATE)
+    assert again.report["order_selection"] == sel
+    np.testing.assert_array_equal(again.A, model.A)
+    fixed = lti.SubspaceIdentifier(order=6, refine_max_nfev=20).fit(runs, dt_s=1 / RATE)
+    assert fixed.order == 6 and "order_selection" not in fixed.report

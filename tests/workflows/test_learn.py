@@ -37,6 +37,9 @@ def test_learn_writes_models_of_its_machine_and_reports_their_errors(learned: tu
     assert report["timing_s"]["train_s"] <= BUDGET_MIN * 60 * 1.25  # within the budget, setup included
     members = getattr(models.ann["x"], "members", (models.ann["x"],))
     assert len(members) == report["members"] == 2  # learn's default ensemble, each network loaded
+    chosen = report["lti"]["order_selection"]  # the LTI model's order chosen on held-out runs, as saved
+    assert report["lti"]["order"] == chosen["chosen"] == models.lti.order
+    assert set(chosen["holdout_rms_um"]) == {str(n) for n in chosen["candidates"]} and chosen["holdout_runs"] >= 1
 
 
 def test_ensemble_rounds_share_what_is_left_of_the_budget(monkeypatch) -> None:
