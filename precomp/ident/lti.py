@@ -787,9 +787,10 @@ class SubspaceIdentifier:
         return A, B, C, D, s, notes, t_subspace, subspace_rms, refine_info
 
     def select_order(self, pairs: Sequence[Pair]) -> tuple[StreamedR, int, dict[str, Any]]:
-        """Choose the state dimension from the data: each of ``order_candidates`` below the horizon identified on
-        the runs less the held-out ones, its free-run error (µm RMS per axis) on the held-out runs; the smallest
-        candidate within ``select_rtol`` of the best error (RMS over the axes) is chosen.
+        """Choose the state dimension from the data: the ``order_candidates`` below the horizon, in ascending order,
+        each identified on the runs less the held-out ones and its free-run error (µm RMS per axis) measured on the
+        held-out runs, until one lowers the best error so far (RMS over the axes) by less than ``select_rtol``; the
+        smallest candidate tried whose error is within ``select_rtol`` of the best is chosen.
 
         Returns the R factor of all runs (the two parts' merged, so the data are read once), the order and the
         selection's report. Needs at least two runs (whole runs are held out, as they start at rest).
@@ -806,17 +807,21 @@ class SubspaceIdentifier:
         held = [pairs[i] for i in held_idx]
         acc_fit = self._enough(self._hankel_r(fit))
         errors: dict[int, np.ndarray] = {}
+        score: dict[int, float] = {}
         for n in self._candidates():
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # a candidate's stabilisation notes; the chosen one's are reported
                 A, B, C, D, *_ = self._estimate(acc_fit, fit, n)
             errors[n] = _rms_errors(A, B, C, D, held)[0]
-        score = {n: float(np.sqrt(np.mean(e**2))) for n, e in errors.items()}
+            before = min(score.values(), default=math.inf)
+            score[n] = float(np.sqrt(np.mean(errors[n] ** 2)))
+            if score[n] >= before * (1.0 - self.select_rtol):
+                break  # diminishing returns: the larger candidates are not tried (their fits cost the most)
         best = min(score.values())
         chosen = min(n for n, v in score.items() if v <= best * (1.0 + self.select_rtol))
         report = {
             "chosen": chosen,
-            "candidates": sorted(score),
+            "candidates": sorted(score),  # those tried
             "holdout_runs": len(held),
             "holdout_rms_um": {str(n): [float(v * 1e6) for v in e] for n, e in errors.items()},
             "select_rtol": self.select_rtol,

@@ -314,6 +314,8 @@ def test_the_order_is_chosen_on_held_out_runs(true_model):
     err = {int(n): np.sqrt(np.mean(np.square(v))) for n, v in sel["holdout_rms_um"].items()}
     assert err[2] > 3 * err[4]  # too few states miss the dynamics on runs they never saw
     assert err[6] > err[4] / (1 + ident.select_rtol)  # and more states did not buy more than the tolerance
+    # 6 bought nothing over 4, so 8 and 10 (the costliest fits) are not tried
+    assert CHOOSE.fit(runs, dt_s=1 / RATE).report["order_selection"]["candidates"] == [4, 6]
     # an eight-state closed loop: 4 states err many times more on the held-out runs, and 8 is chosen
     eight = eight_state_system()
     runs = broadband_runs(eight, [3000, 2500, 2000, 2200, 1800], 1e-7, seed=12)
