@@ -725,8 +725,11 @@ class SubspaceIdentifier:
             acc, order, selection = self.select_order(pairs)
         else:
             acc, order, selection = self.r_factor(pairs), self.order, None
-        t_select = time.perf_counter() - t_start
-        A, B, C, D, s, notes, t_subspace, subspace_rms, refine_info = self._estimate(acc, pairs, order)
+        t_select = time.perf_counter() - t_start if selection is not None else 0.0
+        A, B, C, D, s, notes = self._subspace(acc, pairs, order)
+        t_subspace = time.perf_counter() - t_start - t_select  # the R factor counts here when the order was given
+        subspace_rms = _rms_errors(A, B, C, D, pairs) if self.refine else None
+        A, B, C, D, refine_info = self._refined(A, B, C, D, pairs)
         Ac, Bc = d2c(A, B, dt)
         ax = tuple(axes) if axes is not None else (run_axes or _default_axes(ny))
         model = LTIModel(Ac, Bc, C, D, dt, ax, tuple(s[: min(len(s), 4 * order + 8)]))
@@ -757,34 +760,33 @@ class SubspaceIdentifier:
         self.singular_values_ = s
         return model
 
-    def _estimate(self, acc: StreamedR, pairs: Sequence[Pair], order: int) -> tuple[Any, ...]:
-        """(A, B, C, D) of ``order`` states in discrete time from the R factor ``acc`` of ``pairs``, with the
-        singular values, the stabilisation notes, the subspace step's seconds, the subspace model's free-run error
-        (before the refinement; None without it) and the refinement's report."""
-        import time
-
-        t0 = time.perf_counter()
+    def _subspace(self, acc: StreamedR, pairs: Sequence[Pair], order: int) -> tuple[Any, ...]:
+        """Discrete (A, B, C, D) of ``order`` states from the R factor ``acc`` of ``pairs``, with all singular
+        values and the stabilisation notes."""
         nu, ny = pairs[0][0].shape[1], pairs[0][1].shape[1]
         A, C, s = self.observability(acc.R, nu, ny, order)
         A, notes = self.stabilize(A)
         B, D = self.input_matrices(A, C, pairs)
-        t_subspace = time.perf_counter() - t0
-        subspace_rms = _rms_errors(A, B, C, D, pairs) if self.refine else None
-        refine_info: dict[str, Any] = {"enabled": bool(self.refine)}
-        if self.refine:
-            A, B, C, D, refine_info = _refine_output_error(
-                A,
-                B,
-                C,
-                D,
-                pairs,
-                self.feedthrough,
-                self.refine_max_samples,
-                self.refine_max_nfev,
-                self.refine_max_time_s,
-            )
-            refine_info["enabled"] = True
-        return A, B, C, D, s, notes, t_subspace, subspace_rms, refine_info
+        return A, B, C, D, s, notes
+
+    def _refined(
+        self, A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, pairs: Sequence[Pair]
+    ) -> tuple[Any, ...]:
+        """(A, B, C, D) after the output-error refinement on ``pairs`` (as they are when it is off), and its report."""
+        if not self.refine:
+            return A, B, C, D, {"enabled": False}
+        A, B, C, D, info = _refine_output_error(
+            A,
+            B,
+            C,
+            D,
+            pairs,
+            self.feedthrough,
+            self.refine_max_samples,
+            self.refine_max_nfev,
+            self.refine_max_time_s,
+        )
+        return A, B, C, D, {**info, "enabled": True}
 
     def select_order(self, pairs: Sequence[Pair]) -> tuple[StreamedR, int, dict[str, Any]]:
         """Choose the state dimension from the data: the ``order_candidates`` below the horizon, in ascending order,
@@ -811,7 +813,8 @@ class SubspaceIdentifier:
         for n in self._candidates():
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # a candidate's stabilisation notes; the chosen one's are reported
-                A, B, C, D, *_ = self._estimate(acc_fit, fit, n)
+                A, B, C, D, *_ = self._subspace(acc_fit, fit, n)
+                A, B, C, D, _ = self._refined(A, B, C, D, fit)
             errors[n] = _rms_errors(A, B, C, D, held)[0]
             before = min(score.values(), default=math.inf)
             score[n] = float(np.sqrt(np.mean(errors[n] ** 2)))
