@@ -1,7 +1,8 @@
 """Issue 20 item 3, tried and not kept: the first try with stage 2 changed where the models are least sure.
 
 Usage: python scripts/first_try_variants.py VARIANT [--parts all|NAME,...|FILE.svg,...] [--amax 1,3]
-       [--seeds 0-5] [--speed-m-s 0.04] [--fraction 0.0] [--smooth-gain 10] [--lowpass-hz 40] [--json]
+       [--seeds 0-5] [--speed-m-s 0.04] [--min-speed-m-s 0.001] [--fraction 0.0] [--smooth-gain 10]
+       [--lowpass-hz 40] [--json]
 
 The first try's worst samples are where the stage is slow (corners at 10-30 mm/s, an axis creeping or reversing):
 there the models predict 3-5 µm and the machine gives 14-24 µm on every seed. Each VARIANT changes stage 2 there:
@@ -15,6 +16,12 @@ there the models predict 3-5 µm and the machine gives 14-24 µm on every seed. 
 * ``lowpass``: keep only the correction's slow part: stage 2's reference becomes r₀ + LP(r − r₀), r₀ stage 1's
   reference and LP a zero-phase second-order Butterworth low-pass at ``--lowpass-hz`` (the models mispredict the
   machine's response to a change of r most above 40 Hz, docs/results/refine.md).
+* ``no-reversal``: no back-and-forth of an axis the part moves: where the target moves an axis at a speed between
+  ``--min-speed-m-s`` and ``--speed-m-s`` (m/s), that axis's reference may not step against the target's direction
+  (r_{i+1} − r_i has the sign of Ξ̄_{i+1} − Ξ̄_i, linear rows of stage 2's problem). Unconstrained, letter r's first
+  try reverses x 40 times and y 27 times where the target reverses 1 and 5 times: small moves that the networks
+  credit with an effect the machine's friction does not give (near standstill the measured response to a change of
+  r is 0.3-0.7 of the networks').
 
 Each part is measured as ``scripts/first_try.py`` measures it (one optimization per a_max, the program and its
 same-time baseline job run with every seed); ``first_try.py`` with the same arguments measures the package's own
@@ -39,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # the scripts' own hel
 import numpy as np  # noqa: E402
 from first_try import measure, parts_from, seeds_from  # noqa: E402
 
-VARIANTS = ("band-slow", "smooth-slow", "lowpass")
+VARIANTS = ("band-slow", "smooth-slow", "lowpass", "no-reversal")
 
 
 def slowness(target: np.ndarray, rate_hz: float, speed_m_s: float) -> np.ndarray:
@@ -115,6 +122,28 @@ def lowpass(cutoff_hz: float) -> None:
     pipeline.solve_stage2 = solve_stage2
 
 
+def no_reversal(min_speed_m_s: float, max_speed_m_s: float) -> None:
+    """Stage 2's reference may not step against the target's direction of an axis moving between the two speeds
+    (m/s), in this process."""
+    import precomp.optimize.stage2 as stage2
+
+    package_input_rows = stage2._WindowNLP._input_rows
+
+    def input_rows(self: Any, lin: Any, a: int) -> None:
+        package_input_rows(self, lin, a)
+        var = self.i_dr + a * self.L + np.arange(self.L)
+        rows, c = stage2._difference_rows(var, self.wm.base_r[:, a] * stage2.UM, 1, self.nx)  # r[s+j+1] − r[s+j]
+        step = np.diff(self.pb.target[self.s : self.e, a])
+        speed = np.abs(step) * self.pb.rate_hz
+        sign = np.where((speed > min_speed_m_s) & (speed < max_speed_m_s), np.sign(step), 0.0)
+        held = sign != 0
+        lo = np.where(sign > 0, 0.0, -np.inf)[held]
+        hi = np.where(sign < 0, 0.0, np.inf)[held]
+        lin.add(rows[held], c[held], lo, hi)
+
+    stage2._WindowNLP._input_rows = input_rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("variant", choices=VARIANTS, help="what changes in stage 2 (see the module docstring)")
@@ -122,6 +151,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--amax", default="1,3", help="output acceleration limits, m/s² (comma list)")
     ap.add_argument("--seeds", default="0-5", help="machine seeds: a range A-B or a comma list")
     ap.add_argument("--speed-m-s", type=float, default=0.04, help="path speed below which the part is slow, m/s")
+    ap.add_argument(
+        "--min-speed-m-s", type=float, default=1e-3, help="no-reversal: the axis speed above which it holds, m/s"
+    )
     ap.add_argument("--fraction", type=float, default=0.0, help="band-slow: the band at standstill, a share of μ")
     ap.add_argument("--smooth-gain", type=float, default=10.0, help="smooth-slow: the weight's rise at standstill")
     ap.add_argument("--lowpass-hz", type=float, default=40.0, help="lowpass: the correction's cut-off, Hz")
@@ -129,12 +161,16 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not args.speed_m_s > 0 or not 0 <= args.fraction <= 1 or args.smooth_gain < 0 or not args.lowpass_hz > 0:
         ap.error("--speed-m-s and --lowpass-hz must be positive, --fraction within [0, 1], --smooth-gain >= 0")
+    if not 0 <= args.min_speed_m_s < args.speed_m_s:
+        ap.error("--min-speed-m-s must be within [0, --speed-m-s)")
     if args.variant == "band-slow":
         band_slow(args.speed_m_s, args.fraction)
     elif args.variant == "smooth-slow":
         smooth_slow(args.speed_m_s, args.smooth_gain)
-    else:
+    elif args.variant == "lowpass":
         lowpass(args.lowpass_hz)
+    else:
+        no_reversal(args.min_speed_m_s, args.speed_m_s)
     seeds = seeds_from(args.seeds)
     for source in parts_from(args.parts):
         for a in (float(v) for v in args.amax.split(",")):
