@@ -105,6 +105,15 @@ def cmd_identify(args: argparse.Namespace) -> int:
     return 0
 
 
+def order_line(selection: dict[str, Any]) -> str:
+    """One line on how the LTI model's order was chosen (``order_selection`` of a fit report), µm."""
+    tried = "; ".join(f"{n}: " + " / ".join(f"{v:.2f}" for v in rms) for n, rms in selection["holdout_rms_um"].items())
+    return (
+        f"order {selection['chosen']} chosen: free-run error on {selection['holdout_runs']} held-out runs, um RMS per "
+        f"axis, by order: {tried} (the smallest within {100 * selection['select_rtol']:g} % of the best)"
+    )
+
+
 def format_report(report: dict[str, Any]) -> str:
     """The fit report of ``LTIModel.fit_report()`` as readable text (µm, Hz)."""
     lines = [
@@ -124,13 +133,8 @@ def format_report(report: dict[str, Any]) -> str:
         )
     gain = "; ".join(" ".join(f"{v:.5f}" for v in row) for row in report["dc_gain"])
     lines.append(f"DC gain: [{gain}]  (max deviation from I {report['dc_gain_error']:.2e})")
-    chosen = report.get("order_selection")
-    if chosen:
-        tried = "; ".join(f"{n}: " + " / ".join(f"{v:.2f}" for v in rms) for n, rms in chosen["holdout_rms_um"].items())
-        lines.append(
-            f"order {chosen['chosen']} chosen: free-run error on {chosen['holdout_runs']} held-out runs, um RMS per "
-            f"axis, by order: {tried} (the smallest within {100 * chosen['select_rtol']:g} % of the best)"
-        )
+    if report.get("order_selection"):
+        lines.append(order_line(report["order_selection"]))
     lines.append("free-run simulation error on the data:")
     for axis, f in report.get("fit", {}).items():
         lines.append(f"  {axis}: {f['rms_um']:.3f} um RMS, fit {f['fit_percent']:.4f} %")
@@ -373,7 +377,9 @@ def cmd_learn(args: argparse.Namespace) -> int:
         f"{report['members']} network(s) per axis"
     )
     lti = ", ".join(f"{a} {v:.2f}" for a, v in report["lti"]["rms_um"].items())
-    print(f"LTI free-run error on the data: {lti} um RMS")
+    print(f"LTI model of order {report['lti']['order']}, free-run error on the data: {lti} um RMS")
+    if report["lti"].get("order_selection"):
+        print("  " + order_line(report["lti"]["order_selection"]))
     print_error_tables(report)
     print("time: " + ", ".join(f"{k} {v:.0f}" for k, v in report["timing_s"].items()))
     return 0

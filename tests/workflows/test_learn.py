@@ -68,6 +68,21 @@ def test_ensemble_rounds_share_what_is_left_of_the_budget(monkeypatch) -> None:
     assert [s for s, _ in shares][1:] == [1.0, 1.0]  # the first overran all of it: the rest get the 1 s floor
 
 
+def test_learns_text_report_names_the_lti_models_order(learned: tuple[Path, dict], monkeypatch, capsys) -> None:
+    """Without --json: the LTI model's order and the held-out error of every order tried, as the JSON has them."""
+    import precomp.cli.ident as cli_ident
+
+    out, report = learned
+    monkeypatch.setattr(cli_ident, "learn", lambda *a, **k: report)  # the fixture's report, printed as text
+    assert main(["learn", "-o", str(out), "--data", str(out / "data"), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    chosen = report["lti"]["order_selection"]
+    assert f"LTI model of order {report['lti']['order']}, free-run error on the data" in text
+    assert f"order {chosen['chosen']} chosen: free-run error on {chosen['holdout_runs']} held-out runs" in text
+    for order, rms in chosen["holdout_rms_um"].items():
+        assert f"{order}: " + " / ".join(f"{v:.2f}" for v in rms) in text
+
+
 def test_learn_reuses_a_complete_data_set(learned: tuple[Path, dict], tmp_path: Path, capsys) -> None:
     out, _ = learned
     again = tmp_path / "again"
