@@ -37,6 +37,14 @@ def single_threaded() -> None:
         torch.set_num_threads(1)
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on: its affinity where the OS tells it, else ``os.cpu_count()``; at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 _IN_WORKER = False
 
 

@@ -1,7 +1,7 @@
 """precomp on machines it was not tuned on: learn each zoo machine, then optimize and run parts on it.
 
 Usage: python scripts/zoo.py [--machines xy_heavy_gantry,xy_light_fast,xy_friction_cable] [--minutes 60]
-       [--budget-min 20] [--parts letter_r,letter_y] [--amax 1,3] [--workers 1] [-o zoo/] [--results DIR] [--json]
+       [--budget-min 20] [--parts letter_r,letter_y] [--amax 1,3] [--workers N] [-o zoo/] [--results DIR] [--json]
 
 For each machine (bundled names or machine files): ``precomp learn`` into ``OUT/<machine>/`` (data, LTI model,
 learn's two networks per axis within the budget; a folder that already holds the models is reused), then every part
@@ -28,7 +28,7 @@ from _provenance import results, write_results  # noqa: E402
 ZOO = ("xy_heavy_gantry", "xy_light_fast", "xy_friction_cable")
 
 
-def learn_machine(name: str, out: Path, minutes: float, budget_min: float, workers: int) -> dict:
+def learn_machine(name: str, out: Path, minutes: float, budget_min: float, workers: int | None) -> dict:
     """The learn report of ``name``'s models in ``out`` (made now, or read back if the folder has them)."""
     from precomp.machine import load_machine
     from precomp.workflows.learn import learn
@@ -90,7 +90,9 @@ def main() -> None:
     ap.add_argument("--budget-min", type=float, default=20.0, help="training budget per machine, minutes")
     ap.add_argument("--parts", default="letter_r,letter_y", help="bundled parts, comma-separated")
     ap.add_argument("--amax", default="1,3", help="a_max values, m/s², comma-separated")
-    ap.add_argument("--workers", type=int, default=1, help="worker processes for collecting and training")
+    ap.add_argument(
+        "--workers", type=int, default=None, help="worker processes for collecting and training (default: learn's)"
+    )
     ap.add_argument("-o", "--out", type=Path, default=Path("zoo"), help="where the data and models go")
     ap.add_argument("--results", type=Path, default=None, help="write DIR/zoo.json (docs/results/ format)")
     ap.add_argument("--json", action="store_true", help="print the records as one JSON object")
@@ -107,7 +109,8 @@ def main() -> None:
                 print(json.dumps(r))
     command = (
         f"python scripts/zoo.py --machines {args.machines} --minutes {args.minutes:g} --budget-min "
-        f"{args.budget_min:g} --parts {args.parts} --amax {args.amax} --workers {args.workers}"
+        f"{args.budget_min:g} --parts {args.parts} --amax {args.amax}"
+        + (f" --workers {args.workers}" if args.workers is not None else "")
     )
     result = results(
         "precomp on machines it was not tuned on (the zoo)",

@@ -325,7 +325,13 @@ def _register_learn(sub: argparse._SubParsersAction) -> None:
         "--data", type=Path, default=None, metavar="DIR", help="data set to use or collect (default OUT/data)"
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the data set and the training (default 0)")
-    p.add_argument("--workers", type=int, default=1, help="worker processes for collecting and training (default 1)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="worker processes for collecting and training (default: one per axis, up to the CPUs: the budget is "
+        "wall-clock time)",
+    )
     p.add_argument(
         "--members",
         type=int,
@@ -374,7 +380,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
         return 0
     print(
         f"models: {report['models']}  machine {machine.name}, {report['runs']} runs, {report['minutes']:g} min, "
-        f"{report['members']} network(s) per axis"
+        f"{report['members']} network(s) per axis, {report['workers']} process(es)"
     )
     lti = ", ".join(f"{a} {v:.2f}" for a, v in report["lti"]["rms_um"].items())
     print(f"LTI model of order {report['lti']['order']}, free-run error on the data: {lti} um RMS")

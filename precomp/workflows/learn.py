@@ -17,6 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from precomp._workers import usable_cpus
 from precomp.errors import PrecompError
 from precomp.excite import ExciteSettings
 from precomp.ident.ann import AxisModel, read_runs, save_members, save_models, train_models
@@ -41,7 +42,7 @@ def learn(
     budget_s: float,
     data_dir: str | Path | None = None,
     seed: int = 0,
-    workers: int = 1,
+    workers: int | None = None,
     progress: Progress | None = None,
     bars: bool = False,
     excite: ExciteSettings | None = None,
@@ -52,7 +53,8 @@ def learn(
     ``data_dir`` (default ``out_dir/data``): a complete data set there is used as it is (any machine: it must be
     ``machine``'s); otherwise ``minutes`` of motion are collected into it (resumable), which needs a machine precomp
     can run. ``budget_s``: wall-clock seconds for training both axes (each axis gets the budget divided by the
-    axes trained at a time, ``workers``). ``seed``: the data set's and the training's. ``bars``: tqdm bars.
+    axes trained at a time, ``workers``; default: one process per axis, up to the CPUs this process may use, since
+    the budget is wall-clock time). ``seed``: the data set's and the training's. ``bars``: tqdm bars.
     ``excite``: the excitation settings of the data collected (default ``excite.toml``'s); resuming a data set
     begun with other settings is refused, a complete one is used as it is. ``members``: networks per axis, from the
     seeds ``seed``, ``seed + 1``, … (an ensemble whose mean the optimizer uses), each within its share of the budget.
@@ -61,6 +63,8 @@ def learn(
         raise PrecompError(f"learn: need at least one network per axis, got {members}", option="members")
     if not budget_s > 0:
         raise PrecompError(f"learn: the training budget must be positive, got {budget_s} s", option="budget_min")
+    if workers is None:
+        workers = default_workers(machine)
     out = Path(out_dir)
     data = Path(data_dir) if data_dir is not None else out / "data"
     say = progress or (lambda message: None)
@@ -105,9 +109,15 @@ def learn(
         "lti": lti_report,
         "ann": {a: read_metadata(out / "metadata.json")["axes"][a]["validation"] for a in axes},
         "members": members,
+        "workers": workers,
         **report,
         "timing_s": {k: round(v, 2) for k, v in timing.items()},
     }
+
+
+def default_workers(machine: Machine) -> int:
+    """Learn's processes when none are asked for: one per axis of ``machine``, up to the CPUs this process may use."""
+    return max(1, min(len(machine.axes), usable_cpus()))
 
 
 def _train_within(runs: list, axes: list[str], budget_s: float, workers: int, seed: int, bars: bool) -> dict:

@@ -19,6 +19,7 @@ BUDGET_MIN = 0.25  # 15 s for both axes
 def learned(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("learn") / "models"
     argv = ["learn", "-o", str(out), "--minutes", "0.5", "--budget-min", str(BUDGET_MIN), "--no-progress", "--json"]
+    argv += ["--workers", "1"]  # one process: two would spend part of the 15 s budget checked below starting up
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         assert main(argv) == 0
@@ -37,6 +38,7 @@ def test_learn_writes_models_of_its_machine_and_reports_their_errors(learned: tu
     assert report["timing_s"]["train_s"] <= BUDGET_MIN * 60 * 1.25  # within the budget, setup included
     members = getattr(models.ann["x"], "members", (models.ann["x"],))
     assert len(members) == report["members"] == 2  # learn's default ensemble, each network loaded
+    assert report["workers"] == 1
     chosen = report["lti"]["order_selection"]  # the LTI model's order chosen on held-out runs, as saved
     assert report["lti"]["order"] == chosen["chosen"] == models.lti.order
     assert set(chosen["holdout_rms_um"]) == {str(n) for n in chosen["candidates"]} and chosen["holdout_runs"] >= 1
@@ -66,6 +68,17 @@ def test_ensemble_rounds_share_what_is_left_of_the_budget(monkeypatch) -> None:
     clock[0], shares[:] = 0.0, []
     assert learn_mod._ensemble_within([], ["x"], 10.0, 3, 2, 7, False, lambda m: None) == {"x": ["x7", "x8", "x9"]}
     assert [s for s, _ in shares][1:] == [1.0, 1.0]  # the first overran all of it: the rest get the 1 s floor
+
+
+def test_learn_uses_a_process_per_axis_up_to_the_cpus_by_default(monkeypatch) -> None:
+    """The budget is wall-clock time: without --workers, learn trains the axes side by side where there are CPUs."""
+    import precomp.workflows.learn as learn_mod
+    from precomp.machine import load_machine
+
+    machine = load_machine("xy_linear_motor")
+    for cpus, expected in ((1, 1), (2, 2), (16, 2)):
+        monkeypatch.setattr(learn_mod, "usable_cpus", lambda cpus=cpus: cpus)
+        assert learn_mod.default_workers(machine) == expected
 
 
 def test_learns_text_report_names_the_lti_models_order(learned: tuple[Path, dict], monkeypatch, capsys) -> None:
