@@ -18,10 +18,10 @@ there the models predict 3-5 µm and the machine gives 14-24 µm on every seed. 
   machine's response to a change of r most above 40 Hz, docs/results/refine.md).
 * ``no-reversal``: no back-and-forth of an axis the part moves: where the target moves an axis at a speed between
   ``--min-speed-m-s`` and ``--speed-m-s`` (m/s), that axis's reference may not step against the target's direction
-  (r_{i+1} − r_i has the sign of Ξ̄_{i+1} − Ξ̄_i, linear rows of stage 2's problem). Unconstrained, letter r's first
-  try reverses x 40 times and y 27 times where the target reverses 1 and 5 times: small moves that the networks
-  credit with an effect the machine's friction does not give (near standstill the measured response to a change of
-  r is 0.3-0.7 of the networks').
+  (r_{i+1} − r_i has the sign of Ξ̄_{i+1} − Ξ̄_i, linear rows of stage 2's problem). Unconstrained, the first try's
+  reference steps an axis back and forth where the target moves it one way: small moves that the networks credit
+  with an effect the machine's friction denies (a 1 µm change of x where x stands still moves the output 0.2 µm where
+  the networks predict 0.6, docs/optimization.md).
 
 Each part is measured as ``scripts/first_try.py`` measures it (one optimization per a_max, the program and its
 same-time baseline job run with every seed); ``first_try.py`` with the same arguments measures the package's own
