@@ -99,7 +99,7 @@ def test_learns_text_report_names_the_lti_models_order(learned: tuple[Path, dict
 def test_learn_reuses_a_complete_data_set(learned: tuple[Path, dict], tmp_path: Path, capsys) -> None:
     out, _ = learned
     again = tmp_path / "again"
-    argv = ["learn", "-o", again, "--data", out / "data", "--minutes", "0.5", "--budget-min", "0.1"]
+    argv = ["learn", "-o", again, "--data", out / "data", "--minutes", "0.5", "--budget-min", "0.1", "--workers", "1"]
     assert main([str(a) for a in [*argv, "--no-progress", "--json"]]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["timing_s"]["data_s"] < 1.0 and report["data"] == str(out / "data")
