@@ -595,13 +595,14 @@ class SubspaceIdentifier:
     progress: bool = False
 
     def _check(self) -> None:
-        if self.order is not None and self.order < 1:
+        if self.order is None:
+            if not self._candidates():
+                raise PrecompError(
+                    f"no candidate order between 1 and horizon - 1 ({self.horizon - 1}): {list(self.order_candidates)}"
+                )
+        elif self.order < 1:
             raise PrecompError(f"order must be at least 1, got {self.order}")
-        if self.order is None and not self._candidates():
-            raise PrecompError(
-                f"no candidate order between 1 and horizon - 1 ({self.horizon - 1}): {list(self.order_candidates)}"
-            )
-        if self.order is not None and self.horizon <= self.order:
+        elif self.horizon <= self.order:
             raise PrecompError(f"horizon ({self.horizon}) must exceed the order ({self.order})")
         if self.chunk_rows < 1:
             raise PrecompError("chunk_rows must be positive")
@@ -635,11 +636,9 @@ class SubspaceIdentifier:
             )
         return acc
 
-    def observability(
-        self, R: np.ndarray, nu: int, ny: int, order: int | None = None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(A, C, all singular values) from the R factor by PO-MOESP, for ``order`` states (default ``self.order``)."""
-        k, n = self.horizon, order if order is not None else self.order
+    def observability(self, R: np.ndarray, nu: int, ny: int, order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A, C, all singular values) from the R factor by PO-MOESP, for ``order`` states."""
+        k, n = self.horizon, order
         L = R.T  # H = L Q^T, lower triangular
         i1, i2 = k * nu, k * nu + k * (nu + ny)
         L32 = L[i2:, i1:i2]
