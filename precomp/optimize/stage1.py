@@ -1,7 +1,8 @@
 """Stage 1: the minimum-time contouring problem on the LTI model (paper §4.1, eq. 5–8).
 
 The contour is sampled at N points Ξ_k equally spaced in arc length. Decision variables, per point k:
-the model state z_k and the input r_k; per interval k: the step Δτ_k ≥ 0 and the output's chord
+the model state z_k (of a block-diagonal realization of the model, ``modal_realization``) and the input r_k;
+per interval k: the step Δτ_k ≥ 0 and the output's chord
 velocity v_k (lifted, v_k·Δτ_k = γ_{k+1} - γ_k, so |v| ≤ v_max are bounds and the acceleration limit
 |v_k - v_{k-1}| ≤ a_max·(Δτ_{k-1} + Δτ_k)/2 is linear). The output γ_k = C z_k + D r_k is written in the
 local frame of eq. (6–7) (rotation by the tangent angle α_k): its tangential component is zero and
@@ -118,6 +119,36 @@ def _model_arrays(lti: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
     return A, B, C, D
 
 
+def modal_realization(
+    A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, max_condition: float = 1e6
+) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """The same model with A block-diagonal (one block per real pole, complex pair or cluster): ((A, B, C, D), X).
+
+    The states of the result are X⁻¹ z: A_m = X⁻¹ A X, B_m = X⁻¹ B, C_m = C X (the input-output behaviour is the
+    model's). Stage 1 solves in these states because RK4's Jacobian then has the blocks' nonzeros instead of n²
+    per interval (an order-8 model, as ``precomp learn`` chooses on every zoo machine, has 16 instead of 64).
+    The block-diagonalising similarity is SLICOT's ``MB03RD`` (slycot; python-control's ``bdschur`` does the same)
+    after the real Schur form, each of its elementary transformations bounded by √``max_condition`` (poles too
+    close to be separated so share a block); an X still worse conditioned than ``max_condition`` is not used:
+    the model is returned as it is (X = I).
+    """
+    from scipy.linalg import schur
+    from slycot import mb03rd
+
+    n = A.shape[0]
+    T, Z = schur(A, output="real")
+    A_m, X, blocks, _ = mb03rd(n, T, Z, "U", "N", math.sqrt(max_condition))
+    if not np.all(np.isfinite(X)) or np.linalg.cond(X) > max_condition:
+        return (A, B, C, D), np.eye(n)
+    mask = np.zeros((n, n), dtype=bool)
+    start = 0
+    for size in blocks[blocks > 0]:
+        mask[start : start + size, start : start + size] = True
+        start += size
+    A_m = np.where(mask, A_m, 0.0)
+    return (A_m, np.linalg.solve(X, B), C @ X, D), X
+
+
 def simulate_foh(
     A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, t: np.ndarray, r: np.ndarray, z0: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -154,7 +185,7 @@ def _rk4_vectorised(A: np.ndarray, B: np.ndarray, substeps: int, z: Any, r0: Any
     import casadi as ca
 
     n = A.shape[0]
-    Am, Bm = ca.DM(A), ca.DM(B)
+    Am, Bm = ca.sparsify(ca.DM(A)), ca.DM(B)  # A block-diagonal (modal): its zeros stay out of the Jacobian
     dt = ca.repmat(h / substeps, n, 1)
     Bu0, dBu = ca.mtimes(Bm, r0), ca.mtimes(Bm, r1 - r0) / substeps
     x = z
@@ -623,7 +654,7 @@ class _NLP:
         """ż at point ``k`` (zero: the state is the steady state of the input there)."""
         import casadi as ca
 
-        return ca.mtimes(ca.DM(self.A_h), self.Z[:, k]) + ca.mtimes(ca.DM(self.B_h), self.R[:, k])
+        return ca.mtimes(ca.sparsify(ca.DM(self.A_h)), self.Z[:, k]) + ca.mtimes(ca.DM(self.B_h), self.R[:, k])
 
     def _settle(self) -> None:
         """With r held after the last point, the output comes to rest on it and stays within μ of it on the way.
@@ -707,13 +738,18 @@ class _NLP:
 def _assemble(
     path: _Path,
     model: tuple[np.ndarray, ...],
+    states: np.ndarray,
     sol: dict[str, np.ndarray],
     info: dict[str, Any],
     cfg: Stage1Settings,
     windows: int,
     guess_T: float,
 ) -> Stage1Result:
-    """Stage1Result from the SI solution arrays, with the exact-model check and the success decision."""
+    """Stage1Result from the SI solution arrays, with the exact-model check and the success decision.
+
+    ``model`` is the one solved (:func:`modal_realization`), ``states`` its X: the result's z is X z, the states
+    of the model the caller gave.
+    """
     A, B, C, D = model
     status, iterations, solve_s = info["status"], info["iterations"], info["solve_s"]
     z, r, dtau = sol["z"], sol["r"], np.maximum(sol["dtau"], 0.0)
@@ -759,7 +795,7 @@ def _assemble(
         solve_s=solve_s,
         success=success,
         xy=path.xy.copy(),
-        z=z,
+        z=z @ states.T,
         velocity=vel,
         acceleration=acc,
         mu_m=path.mu.copy(),
@@ -798,16 +834,17 @@ def _settings(settings: OptimizerSettings | Stage1Settings | None) -> Stage1Sett
 
 def _setup(
     problem: ContourProblem, lti: Any, cfg: Stage1Settings, n_points: int | None
-) -> tuple[tuple[np.ndarray, ...], _Path, _Guess, _Scale]:
-    """The model's arrays, sampled path, initial guess and scaling, shared by both solvers."""
-    model = _model_arrays(lti)
+) -> tuple[tuple[np.ndarray, ...], np.ndarray, _Path, _Guess, _Scale]:
+    """The model's arrays in block-diagonal states and their X (:func:`modal_realization`), the sampled path,
+    initial guess and scaling, shared by both solvers."""
+    model, states = modal_realization(*_model_arrays(lti))
     if n_points is None:
         n_points = n_points_for(float(problem.contour.length), problem.tol_m, cfg)
     if int(n_points) < 3:
         raise PrecompError(f"stage 1: need at least 3 points, got {n_points}")
     path = _sample_path(problem, int(n_points), cfg)
     guess, scale = _initial_guess(path, model, cfg)
-    return model, path, guess, scale
+    return model, states, path, guess, scale
 
 
 # --------------------------------------------------------------------------- public API
@@ -835,7 +872,7 @@ def solve_stage1(
     n = n_points if n_points is not None else n_points_for(float(problem.contour.length), problem.tol_m, cfg)
     if n > cfg.full_horizon_max_points:
         return solve_stage1_receding(problem, lti, cfg, n_points=n, progress=progress, on_commit=on_commit)
-    model, path, guess, scale = _setup(problem, lti, cfg, n)
+    model, states, path, guess, scale = _setup(problem, lti, cfg, n)
     idx = np.arange(path.s.shape[0])
     guess_T = float(np.sum(guess.dtau))
     nlp = _NLP(path, idx, model, scale, _Boundary(end_at_rest=cfg.end_at_rest), cfg, guess_T, guess.dtau).setup()
@@ -848,7 +885,7 @@ def solve_stage1(
         # a retry also changes the barrier strategy (the default is tuned for a nearly feasible start)
         mu = (cfg.mu_strategy, cfg.mu_init) if attempt == 0 else (cfg.retry_mu_strategy, 0.1)
         sol, info = nlp.solve(guess, *mu, progress)
-        result = _assemble(path, model, sol, info, cfg, 1, guess_T)
+        result = _assemble(path, model, states, sol, info, cfg, 1, guess_T)
         if best is not None:  # keep the better of the attempts, with the solve effort of all of them
             effort = {"iterations": best.iterations + result.iterations, "solve_s": best.solve_s + result.solve_s}
             better = result if (result.success, -result.T_s) > (best.success, -best.T_s) else best
@@ -958,7 +995,7 @@ def solve_stage1_receding(
     still change them: a consumer checks what it read against the result).
     """
     cfg = _settings(settings)
-    model, path, guess, scale = _setup(problem, lti, cfg, n_points)
+    model, states, path, guess, scale = _setup(problem, lti, cfg, n_points)
     H, ov, N = cfg.horizon_points, cfg.overlap_points, path.s.shape[0]
     acc = _Receding(np.zeros((N, model[0].shape[0])), np.zeros((N, 2)), np.zeros(N - 1), np.zeros((N - 1, 2)))
     starts: list[int] = []  # first points of the committed windows
@@ -1004,7 +1041,7 @@ def solve_stage1_receding(
     status = next((s for s in acc.statuses if s not in ipopt.SUCCESS), acc.statuses[-1])
     info = {"status": status, "iterations": acc.iterations, "solve_s": acc.seconds, "ipopt_success": acc.ok}
     sol_all = {"z": acc.z, "r": acc.r, "dtau": acc.dtau, "v": acc.v}
-    result = _assemble(path, model, sol_all, info, cfg, acc.windows, float(np.sum(guess.dtau)))
+    result = _assemble(path, model, states, sol_all, info, cfg, acc.windows, float(np.sum(guess.dtau)))
     if progress is not None:
         progress(result.message)
     return _raise_if_failed(result)

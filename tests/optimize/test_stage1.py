@@ -20,6 +20,7 @@ from precomp.optimize.stage1 import (
     Stage1Error,
     corner_arc_lengths,
     held_drift,
+    modal_realization,
     n_points_for,
     paper_acceleration,
     simulate_foh,
@@ -403,3 +404,61 @@ def test_rk4_forms_match_the_exact_response() -> None:
     # 8x more sub-steps: RK4's h^4 error shrinks by ~8^4
     assert np.max(np.abs(sq - exact)) < np.max(np.abs(vec - exact)) / 500
     assert not np.allclose(vec, z)  # the steps do move the state
+
+
+def _frequency_response(A, B, C, D, f_hz: np.ndarray) -> np.ndarray:
+    """C (sI − A)⁻¹ B + D at s = 2πj f, (F, 2, 2)."""
+    eye = np.eye(A.shape[0])
+    return np.stack([C @ np.linalg.solve(2j * np.pi * f * eye - A, B) + D for f in f_hz])
+
+
+def coupled(lti: ToyLTI, seed: int = 0) -> ToyLTI:
+    """The same model in other states: z' = S z for a random S, so that every matrix is dense."""
+    S = np.random.default_rng(seed).normal(size=lti.A.shape) + 3 * np.eye(lti.A.shape[0])
+    Si = np.linalg.inv(S)
+    return ToyLTI(S @ lti.A @ Si, S @ lti.B, lti.C @ Si, lti.D)
+
+
+@pytest.mark.parametrize(
+    "poles",
+    [
+        [-20 + 90j, -20 - 90j, -300, -270, -170 + 400j, -170 - 400j, -55 + 80j, -55 - 80j],
+        [-50.0, -50.0, -50.0, -120 + 30j, -120 - 30j],  # a repeated real pole: one cluster, one block
+    ],
+)
+def test_modal_realization_keeps_the_model_and_makes_a_block_diagonal(poles: list[complex]) -> None:
+    """The input-output behaviour is the model's to rounding, A has no entries outside its blocks, and X maps the
+    new states back (A_m = X⁻¹ A X)."""
+    rng = np.random.default_rng(1)
+    n = len(poles)
+    lam = np.diag(np.real(poles)).astype(float)
+    i = 0
+    while i < n:  # the real form of each complex pair
+        if np.imag(poles[i]) != 0:
+            re, im = np.real(poles[i]), np.imag(poles[i])
+            lam[i : i + 2, i : i + 2] = [[re, im], [-im, re]]
+            i += 2
+        else:
+            if i + 1 < n and poles[i + 1] == poles[i]:
+                lam[i, i + 1] = 1.0  # a Jordan chain: not diagonalisable
+            i += 1
+    model = coupled(ToyLTI(lam, rng.normal(size=(n, 2)), rng.normal(size=(2, n)), rng.normal(size=(2, 2))))
+    (A, B, C, D), X = modal_realization(model.A, model.B, model.C, model.D)
+    f = np.array([0.0, 1.0, 10.0, 50.0, 200.0])
+    want = _frequency_response(model.A, model.B, model.C, model.D, f)
+    assert np.max(np.abs(_frequency_response(A, B, C, D, f) - want)) < 1e-9 * np.max(np.abs(want))
+    assert np.allclose(X @ A, model.A @ X, atol=1e-9 * np.abs(model.A).max())
+    assert np.count_nonzero(A) <= 3 * n  # blocks of 1 and 2 (or the cluster of 3) on the diagonal, nothing else
+    assert np.count_nonzero(model.A) == n * n
+
+
+def test_stage1_does_not_depend_on_the_model_s_states(square: Contour, solved) -> None:
+    """The toy loop given in dense coordinates: the same time law and input, and the result's states are the given
+    model's (its exact response from them is the planned output)."""
+    dense = coupled(toy_lti(), seed=4)
+    res = solve(dense, square, a_max=1.0, v_max=1.5, tol_m=MU)
+    assert res.T_s == pytest.approx(solved.T_s, rel=1e-6)
+    assert np.max(np.abs(res.r - solved.r)) < 1e-3 * MU
+    _, g = simulate_foh(dense.A, dense.B, dense.C, dense.D, res.t, res.r, res.z[0])
+    assert np.max(np.abs(g - res.gamma)) < 0.05 * MU
+    assert not np.allclose(res.z, solved.z)  # they are the dense model's states, not the toy's
