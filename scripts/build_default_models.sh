@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Rebuild the shipped default models for the default simulated stage from nothing, reproducibly:
 # collect -> identify -> train three networks per axis (seeds SEED, SEED+1, SEED+2; the optimizer uses their mean).
-# Same seed, same data, same models (CPU, one torch thread per axis).
+# Same seed, same data, same models (CPU, one torch thread per axis) on one machine; on another CPU the C library's
+# libm variants can differ in the last bit and the simulated data with them: models of the same quality, not the
+# same bytes (models/README.md says what was measured).
 #   scripts/build_default_models.sh [MODELS_DIR] [DATA_DIR]
 # Takes about 1 h 10 min on 2 cores (collect 1.5-2.5 min, identify 1.5 min, each member's two axes trained in
 # parallel 17-22 min, validation 1 min).
