@@ -137,12 +137,15 @@ def modal_realization(
 
     n = A.shape[0]
     T, Z = schur(A, output="real")
-    A_m, X, blocks, _ = mb03rd(n, T, Z, "U", "N", math.sqrt(max_condition))
+    try:
+        A_m, X, blocks, _ = mb03rd(n, T, Z, "U", "N", max(1.0, math.sqrt(max_condition)))
+    except RuntimeError:  # slycot's SlycotError: the realization is only a speed-up, the model as it is still works
+        return (A, B, C, D), np.eye(n)
     if not np.all(np.isfinite(X)) or np.linalg.cond(X) > max_condition:
         return (A, B, C, D), np.eye(n)
     mask = np.zeros((n, n), dtype=bool)
     start = 0
-    for size in blocks[blocks > 0]:
+    for size in blocks:
         mask[start : start + size, start : start + size] = True
         start += size
     A_m = np.where(mask, A_m, 0.0)

@@ -462,3 +462,14 @@ def test_stage1_does_not_depend_on_the_model_s_states(square: Contour, solved) -
     _, g = simulate_foh(dense.A, dense.B, dense.C, dense.D, res.t, res.r, res.z[0])
     assert np.max(np.abs(g - res.gamma)) < 0.05 * MU
     assert not np.allclose(res.z, solved.z)  # they are the dense model's states, not the toy's
+
+
+def test_modal_realization_within_a_bound_it_cannot_meet_is_the_model_as_it_is() -> None:
+    """A condition bound below 1, which no transformation meets: the model comes back as it is, X = I."""
+    model = coupled(toy_lti(), seed=2)
+    (A, B, C, D), X = modal_realization(model.A, model.B, model.C, model.D, max_condition=0.5)
+    f = np.array([0.0, 5.0, 40.0])
+    want = _frequency_response(model.A, model.B, model.C, model.D, f)
+    assert np.max(np.abs(_frequency_response(A, B, C, D, f) - want)) < 1e-9 * np.max(np.abs(want))
+    assert np.allclose(X @ A, model.A @ X)
+    assert np.array_equal(X, np.eye(4)) and np.array_equal(A, model.A)
