@@ -340,6 +340,13 @@ def _register_learn(sub: argparse._SubParsersAction) -> None:
         help="networks per axis, from the seeds SEED, SEED + 1, ..., each within 1/K of the budget; the optimizer "
         "uses their mean (default 2; 1 = one network)",
     )
+    p.add_argument(
+        "--order",
+        type=int,
+        default=None,
+        help="the LTI model's state dimension (default: chosen from the data, as identify chooses it; a smaller one "
+        "keeps stage 1 faster)",
+    )
     check.add_excite_option(p)
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress lines or bars")
@@ -355,6 +362,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
     check.seed(args.seed)
     check.workers(args.workers)
     check.at_least(args.members, 1, "--members")
+    check.at_least(args.order, 1, "--order")
     machine = load_machine(args.machine or "xy_linear_motor")
     excite = check.excite_settings(args.excite)
 
@@ -374,6 +382,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
         bars=not args.no_progress,
         excite=excite,
         members=args.members,
+        order=args.order,
     )
     if args.json:
         print_json(report)

@@ -47,6 +47,7 @@ def learn(
     bars: bool = False,
     excite: ExciteSettings | None = None,
     members: int = 2,
+    order: int | None = None,
 ) -> dict[str, Any]:
     """Models of ``machine`` in ``out_dir``; returns the identification report.
 
@@ -58,11 +59,14 @@ def learn(
     ``excite``: the excitation settings of the data collected (default ``excite.toml``'s); resuming a data set
     begun with other settings is refused, a complete one is used as it is. ``members``: networks per axis, from the
     seeds ``seed``, ``seed + 1``, … (an ensemble whose mean the optimizer uses), each within its share of the budget.
+    ``order``: the LTI model's state dimension (default: chosen from the data, as ``precomp identify`` chooses it).
     """
     if members < 1:
         raise PrecompError(f"learn: need at least one network per axis, got {members}", option="members")
     if not budget_s > 0:
         raise PrecompError(f"learn: the training budget must be positive, got {budget_s} s", option="budget_min")
+    if order is not None and order < 1:
+        raise PrecompError(f"learn: the LTI model's order must be at least 1, got {order}", option="order")
     if workers is None:
         workers = default_workers(machine)
     out = Path(out_dir)
@@ -85,7 +89,7 @@ def learn(
         )
     t1 = time.perf_counter()
     say(f"identifying the LTI model from {len(runs)} runs")
-    lti_report = _identify(runs, paths, out / "lti.json")
+    lti_report = _identify(runs, paths, out / "lti.json", order)
     timing["identify_s"] = time.perf_counter() - t1
     t2 = time.perf_counter()
     axes = list(runs[0].reference.axes)
@@ -174,12 +178,12 @@ def _complete(data: Path) -> bool:
     return manifest.is_file() and bool(read_metadata(manifest).get("complete"))
 
 
-def _identify(runs: list, paths: list[Path], out: Path) -> dict[str, Any]:
-    """Identify (the order chosen from the data), save and summarise the LTI model: free-run error per axis (µm RMS),
-    its order and, where chosen, the held-out error of each candidate order."""
+def _identify(runs: list, paths: list[Path], out: Path, order: int | None) -> dict[str, Any]:
+    """Identify (of ``order`` states, or the order chosen from the data), save and summarise the LTI model: free-run
+    error per axis (µm RMS), its order and, where chosen, the held-out error of each candidate order."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the fit report lists them
-        model = SubspaceIdentifier(progress=False).fit(runs)
+        model = SubspaceIdentifier(order=order, progress=False).fit(runs)
     model = model.with_meta(**model_metadata(machine_of_runs(runs), paths))
     model.save(out)
     fit = model.fit_report()

@@ -96,13 +96,17 @@ def test_learns_text_report_names_the_lti_models_order(learned: tuple[Path, dict
         assert f"{order}: " + " / ".join(f"{v:.2f}" for v in rms) in text
 
 
-def test_learn_reuses_a_complete_data_set(learned: tuple[Path, dict], tmp_path: Path, capsys) -> None:
+def test_learn_reuses_a_complete_data_set_and_takes_the_order_given(
+    learned: tuple[Path, dict], tmp_path: Path, capsys
+) -> None:
     out, _ = learned
     again = tmp_path / "again"
     argv = ["learn", "-o", again, "--data", out / "data", "--minutes", "0.5", "--budget-min", "0.1", "--workers", "1"]
-    assert main([str(a) for a in [*argv, "--no-progress", "--json"]]) == 0
+    assert main([str(a) for a in [*argv, "--order", "4", "--no-progress", "--json"]]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["timing_s"]["data_s"] < 1.0 and report["data"] == str(out / "data")
+    assert report["lti"]["order"] == 4 and "order_selection" not in report["lti"]  # given, not chosen
+    assert json.loads((again / "lti.json").read_text())["order"] == 4
 
 
 def test_learn_refuses_another_machines_data_and_an_external_machine_without_data(
@@ -123,3 +127,6 @@ def test_learn_refuses_another_machines_data_and_an_external_machine_without_dat
     assert main(["learn", "-o", str(tmp_path / "k"), "--members", "0", "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--members" in err[0]
+    assert main(["learn", "-o", str(tmp_path / "k"), "--order", "0", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--order" in err[0]
