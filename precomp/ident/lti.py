@@ -594,7 +594,8 @@ class SubspaceIdentifier:
     select_rtol: float = DEFAULTS.order.select_rtol
     progress: bool = False
 
-    def _check(self) -> None:
+    def validate(self) -> None:
+        """Refuse settings that cannot work, in one line (``fit`` calls it; a caller may call it before costly work)."""
         if self.order is None:
             if not self._candidates():
                 raise PrecompError(
@@ -711,7 +712,7 @@ class SubspaceIdentifier:
         """
         import time
 
-        self._check()
+        self.validate()
         t_start = time.perf_counter()
         pairs, rate, run_axes = _pairs_from(data)
         if rate is None:

@@ -132,7 +132,7 @@ def modal_realization(
     close to be separated so share a block); an X still worse conditioned than ``max_condition`` is not used:
     the model is returned as it is (X = I).
     """
-    from scipy.linalg import schur
+    from scipy.linalg import block_diag, schur
     from slycot import mb03rd
 
     n = A.shape[0]
@@ -140,16 +140,11 @@ def modal_realization(
     try:
         A_m, X, blocks, _ = mb03rd(n, T, Z, "U", "N", max(1.0, math.sqrt(max_condition)))
     except RuntimeError:  # slycot's SlycotError: the realization is only a speed-up, the model as it is still works
+        X = None
+    if X is None or not np.all(np.isfinite(X)) or np.linalg.cond(X) > max_condition:
         return (A, B, C, D), np.eye(n)
-    if not np.all(np.isfinite(X)) or np.linalg.cond(X) > max_condition:
-        return (A, B, C, D), np.eye(n)
-    mask = np.zeros((n, n), dtype=bool)
-    start = 0
-    for size in blocks:
-        mask[start : start + size, start : start + size] = True
-        start += size
-    A_m = np.where(mask, A_m, 0.0)
-    return (A_m, np.linalg.solve(X, B), C @ X, D), X
+    in_blocks = block_diag(*(np.ones((size, size)) for size in blocks)).astype(bool)
+    return (np.where(in_blocks, A_m, 0.0), np.linalg.solve(X, B), C @ X, D), X
 
 
 def simulate_foh(

@@ -65,8 +65,8 @@ def learn(
         raise PrecompError(f"learn: need at least one network per axis, got {members}", option="members")
     if not budget_s > 0:
         raise PrecompError(f"learn: the training budget must be positive, got {budget_s} s", option="budget_min")
-    if order is not None and order < 1:
-        raise PrecompError(f"learn: the LTI model's order must be at least 1, got {order}", option="order")
+    identifier = SubspaceIdentifier(order=order, progress=False)
+    identifier.validate()  # before the data are collected
     if workers is None:
         workers = default_workers(machine)
     out = Path(out_dir)
@@ -89,7 +89,7 @@ def learn(
         )
     t1 = time.perf_counter()
     say(f"identifying the LTI model from {len(runs)} runs")
-    lti_report = _identify(runs, paths, out / "lti.json", order)
+    lti_report = _identify(identifier, runs, paths, out / "lti.json")
     timing["identify_s"] = time.perf_counter() - t1
     t2 = time.perf_counter()
     axes = list(runs[0].reference.axes)
@@ -178,12 +178,12 @@ def _complete(data: Path) -> bool:
     return manifest.is_file() and bool(read_metadata(manifest).get("complete"))
 
 
-def _identify(runs: list, paths: list[Path], out: Path, order: int | None) -> dict[str, Any]:
-    """Identify (of ``order`` states, or the order chosen from the data), save and summarise the LTI model: free-run
-    error per axis (µm RMS), its order and, where chosen, the held-out error of each candidate order."""
+def _identify(identifier: SubspaceIdentifier, runs: list, paths: list[Path], out: Path) -> dict[str, Any]:
+    """Identify with ``identifier``, save and summarise the LTI model: free-run error per axis (µm RMS), its order
+    and, where it was chosen from the data, the held-out error of each candidate order."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the fit report lists them
-        model = SubspaceIdentifier(order=order, progress=False).fit(runs)
+        model = identifier.fit(runs)
     model = model.with_meta(**model_metadata(machine_of_runs(runs), paths))
     model.save(out)
     fit = model.fit_report()
