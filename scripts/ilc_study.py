@@ -4,6 +4,8 @@ Usage:
   python scripts/ilc_study.py transfer PART --amax A [--rounds R] [--update U] [options]
   python scripts/ilc_study.py loop PART --amax A [--trials 3] [--seed 0] [--update U] [options]
   python scripts/ilc_study.py response PART --amax A
+  python scripts/ilc_study.py dither PART --amax A [--compare-machine FILE]
+  python scripts/ilc_study.py repeat PART --amax A [--trials K] [--seed S] [--update U] [options]
 
 ``transfer`` (noise taken out): the part's first try r_0 (``optimize_contour``, cached in ``--cache``) is run with
 ``--seeds`` seeds (from 1000, the floor's); the mean output ȳ_0 carries only floor/√S of noise, so its contour error
@@ -19,6 +21,15 @@ which is what ``optimize_contour`` gives), plus the final reference run on 10 mo
 ``response``: how well the models predict the machine's response to a small change of the reference: r_0 plus a
 1 µm band-limited random change, run with the same seed as r_0 (the same seed gives the same run-to-run variation,
 so the difference is the response alone), against the ANNs' and the LTI model's predicted change.
+
+``dither``: the machine's response to ± 1 µm band-limited changes of r_0 (same seed), split into its odd part
+(½(Δy₊ − Δy₋), what a linear model can predict) and its even part (½(Δy₊ + Δy₋), the same whichever the sign),
+RMS per µm of change; ``--compare-machine`` repeats it on another machine file (e.g. the same preset with
+``[friction] enabled = false``) with the same reference. It also gives how the run-to-run noise (10 seeds' outputs
+minus their mean) spreads its power over frequency.
+
+``repeat``: the update alone, without run-to-run noise: K trials and updates from the first try, every run with
+the same seed, so that what changes from trial to trial is only what the update did.
 
 Updates (``--update``): ``gauss_newton`` and ``stage2`` (``--method ann`` with that ``[ilc] update``) and ``lti``.
 Options change refine.toml's ``[ilc]`` / ``[lti]`` (``--step``, ``--lowpass``, ``--ilc KEY=VALUE``) and stage 2's
@@ -40,7 +51,7 @@ import numpy as np
 from precomp.cli._common import resolve_part
 from precomp.geometry import load_part
 from precomp.ident.bundle import ModelBundle
-from precomp.metrics import ContourMetrics, closest, l1_l2_linf
+from precomp.metrics import ContourMetrics, closest, deviation, l1_l2_linf
 from precomp.optimize.ilc import lifted_response, refine_settings
 from precomp.optimize.pipeline import optimize_contour
 from precomp.optimize.problem import ContourProblem
@@ -81,10 +92,10 @@ def _stats(outputs: np.ndarray, contour: Any) -> dict[str, list[float]]:
 
 def _setup(args: argparse.Namespace) -> SimpleNamespace:
     """Machine, models, problem, the cached first try, the settings and the updater the options ask for."""
-    machine, models = ModelBundle.load_with_machine(None, None)
+    machine, models = ModelBundle.load_with_machine(args.models, args.machine)
     part = load_part(resolve_part(args.part), limits=machine.limits)
     problem = ContourProblem.create(part.contours[0], machine.limits, args.amax, None, None, models.rate_hz)
-    cache = Path(args.cache) / f"{part.name}_a{args.amax:g}_r0.npy"
+    cache = Path(args.cache) / f"{machine.name}_{models.folder.name}_{part.name}_a{args.amax:g}_r0.npy"
     if not cache.is_file():
         cache.parent.mkdir(parents=True, exist_ok=True)
         np.save(cache, optimize_contour(problem, models).reference.r)
@@ -108,7 +119,8 @@ def _setup(args: argparse.Namespace) -> SimpleNamespace:
 
 def _header(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     table = s.settings.lti if s.method == "lti" else s.settings.ilc
-    return {"study": args.what, "part": s.part, "a_max": args.amax, "method": s.method, "settings": vars(table),
+    return {"study": args.what, "part": s.part, "a_max": args.amax, "machine": s.machine.name,
+            "models": str(s.models.folder), "method": s.method, "settings": vars(table),
             "stage2": s.stage2}  # fmt: skip
 
 
@@ -174,16 +186,64 @@ def response(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     return {"change_rms_um": 1.0, "bands": bands}
 
 
+def repeat(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
+    """``--trials`` updates from r_0, every run with seed ``--seed``: each trial's measured error, where its worst
+    sample is (and how fast the target moves there) and the update's α."""
+    rate = s.problem.rate_hz
+    speed = np.linalg.norm(np.gradient(s.ilc.start.target, axis=0), axis=1) * rate  # the target's path speed, m/s
+    refs, outs, trials = [s.r0], [], []
+    for k in range(1, args.trials + 2):
+        outs.append(_runs(s.machine, refs[-1], rate, [args.seed])[0])
+        dev = deviation(outs[-1], s.problem.contour)
+        worst = int(np.argmax(dev))
+        where = {"sample": worst, "target_speed_mm_s": round(float(speed[worst]) * 1e3, 1)}
+        trials.append({"trial": k, "measured": _um(l1_l2_linf(outs[-1], s.problem.contour)), "worst": where})
+        if k <= args.trials:
+            step = s.ilc.update(refs, outs)
+            trials[-1]["alpha"] = step.alpha
+            refs.append(step.r)
+    return {"seed": args.seed, "trials": trials}
+
+
+def dither(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
+    """Odd and even parts of the response to ± 1 µm band-limited changes of r_0, per machine and band."""
+    from scipy.signal import butter, sosfiltfilt
+
+    from precomp.machine import load_machine
+
+    rate, n = s.problem.rate_hz, s.r0.shape[0]
+    machines = [s.machine] + ([load_machine(args.compare_machine)] if args.compare_machine else [])
+    out = []
+    for machine in machines:
+        y0 = _runs(machine, s.r0, rate, [1])[0]
+        rng = np.random.default_rng(3)
+        for lo, hi in ((3.0, 10.0), (10.0, 40.0), (40.0, 80.0), (80.0, 150.0)):
+            sos = butter(2, [lo, hi], btype="band", fs=rate, output="sos")
+            p = sosfiltfilt(sos, rng.standard_normal((n, 2)), axis=0)
+            p *= 1e-6 / np.sqrt(np.mean(p**2))
+            up, down = (_runs(machine, s.r0 + sign * p, rate, [1])[0] - y0 for sign in (1.0, -1.0))
+            out.append({"machine": machine.name, "band_hz": [lo, hi], "odd_per_um": _rms_um(0.5 * (up - down)),
+                        "even_per_um": _rms_um(0.5 * (up + down))})  # fmt: skip
+    outs = _runs(s.machine, s.r0, rate, list(range(1000, 1010)))
+    power = np.abs(np.fft.rfft(outs - outs.mean(axis=0), axis=1)) ** 2
+    freq = np.fft.rfftfreq(n, 1.0 / rate)
+    edges = (0.0, 3.0, 10.0, 30.0, 60.0, 0.5 * rate)
+    band = np.digitize(freq, edges[1:-1])  # bin j: edges[j] <= f < edges[j + 1], the last up to Nyquist
+    shares = {f"{edges[j]:g}-{edges[j + 1]:g}": round(float(power[:, band == j].sum() / power.sum()), 3)
+              for j in range(len(edges) - 1)}  # fmt: skip
+    return {"change_rms_um": 1.0, "bands": out, "noise_power_share_by_band_hz": shares}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Parse, run the study, print JSON."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=["transfer", "loop", "response"])
+    p.add_argument("what", choices=["transfer", "loop", "response", "dither", "repeat"])
     p.add_argument("part")
     p.add_argument("--amax", type=float, required=True)
     p.add_argument("--seeds", type=int, default=10, help="seeds per mean output (transfer) / final check (loop)")
     p.add_argument("--rounds", type=int, default=1, help="transfer: updates")
-    p.add_argument("--trials", type=int, default=3, help="loop: as precomp refine --trials")
-    p.add_argument("--seed", type=int, default=0, help="loop: as precomp refine --seed")
+    p.add_argument("--trials", type=int, default=3, help="loop: as precomp refine --trials; repeat: updates")
+    p.add_argument("--seed", type=int, default=0, help="loop: as precomp refine --seed; repeat: every run's")
     p.add_argument("--update", choices=["gauss_newton", "stage2", "lti"], default="gauss_newton")
     p.add_argument("--step", type=float, help="[ilc] / [lti] step")
     p.add_argument("--lowpass", type=float, help="[ilc] / [lti] lowpass_hz")
@@ -192,10 +252,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--aim-band", type=float, help="stage2: [stage2] aim_band_fraction")
     p.add_argument("--smooth", type=float, help="stage2: [stage2] smooth_weight")
     p.add_argument("--max-iter", type=int, help="stage2: [stage2] max_iter (IPOPT)")
+    p.add_argument("--models", help="the models' folder (default: the shipped models)")
+    p.add_argument("--machine", help="a machine preset or file (default: the models' machine)")
+    p.add_argument("--compare-machine", metavar="FILE", help="dither: a second machine file, run the same way")
     p.add_argument("--cache", default="/tmp/precomp_ilc_study", help="folder of the cached first tries")
     args = p.parse_args(argv)
     s = _setup(args)
-    body = {"transfer": transfer, "loop": loop, "response": response}[args.what](args, s)
+    studies = {"transfer": transfer, "loop": loop, "response": response, "dither": dither, "repeat": repeat}
+    body = studies[args.what](args, s)
     print(json.dumps({**_header(args, s), **body}))
     return 0
 

@@ -6,14 +6,14 @@ rate, and sample i of every trial is the same instant of the same time law, so a
 reference is "shifted to the current reference" by taking the same sample index.
 
 - **Model-based ILC** (:class:`AnnILC`, ``precomp refine --method ann``): each axis's model is corrected by the
-  trials' residual, :class:`CorrectedModel` γ(r) + b, b = lowpass(ē), ē the mean of y_j − γ(r_j) over the latest
+  trials' residual, :class:`CorrectedModel` γ(r) + b, b = Q(ē), ē the mean of y_j − γ(r_j) over the latest
   ``[ilc] memory`` trials (per axis, m); the correction is constant in r, so its Jacobian is the ANN's own. Then
   (``[ilc] update``) either
   - ``"gauss_newton"`` (the default): one regularised Gauss-Newton step on the reference through the ANNs'
     Jacobian J at r_k, r_{k+1} = r_k + step · Q[(JᵀJ + w λ_max I)⁻¹ Jᵀ e] per axis, e the corrected models'
     error at r_k (to stage 2's target Ξ̄, or to the nearest contour point: ``[ilc] target``), Q the zero-phase
-    low-pass; with ``memory`` 1 this is classic ILC on the latest trial's measured error with the ANN as its
-    learning filter; or
+    low-pass (:class:`RobustnessFilter`, its cut-off raised where the path is slow); with ``memory`` 1 this is
+    classic ILC on the latest trial's measured error with the ANN as its learning filter; or
   - ``"stage2"``: stage 2 solved again through the corrected models, warm-started at r_k (its tolerance band,
     bounds and smoothness penalty shape the update as they shaped the first try).
 - **Lifted norm-optimal ILC** (:class:`LiftedILC`, ``--method lti``): r_{k+1} = r_k + step · (GᵀG + w I)⁻¹ Gᵀ e_k,
@@ -58,7 +58,9 @@ GN_TARGETS = ("time_law", "contour")
 @dataclass(frozen=True)
 class AnnILCSettings:
     """``[ilc]``: the model-based update's form (``update``), its step, the zero-phase low-pass (Hz) of the mean
-    residual, how many trials it averages, and the Gauss-Newton step's input weight (relative to λ_max)."""
+    residual and of the step, how many trials it averages, the Gauss-Newton step's input weight (relative to
+    λ_max) and target, and the low-pass's higher cut-off (Hz) where the target is slower than ``corner_speed_m_s``
+    (m/s)."""
 
     update: str
     step: float
@@ -67,6 +69,8 @@ class AnnILCSettings:
     memory: int
     weight_input: float
     target: str
+    corner_lowpass_hz: float
+    corner_speed_m_s: float
 
 
 @dataclass(frozen=True)
@@ -117,6 +121,13 @@ class RefineSettings:
             raise PrecompError(f"refine.toml [ilc]: update is one of {', '.join(ANN_UPDATES)}, got {self.ilc.update!r}")
         if self.ilc.target not in GN_TARGETS:
             raise PrecompError(f"refine.toml [ilc]: target is one of {', '.join(GN_TARGETS)}, got {self.ilc.target!r}")
+        if not (self.ilc.corner_lowpass_hz >= 0 and self.ilc.corner_speed_m_s >= 0):
+            raise PrecompError("refine.toml [ilc]: corner_lowpass_hz and corner_speed_m_s must be >= 0 (0: off)")
+        if 0 < self.ilc.corner_lowpass_hz < self.ilc.lowpass_hz:
+            raise PrecompError(
+                f"refine.toml [ilc]: corner_lowpass_hz ({self.ilc.corner_lowpass_hz:g}) must be 0 (off) or at least "
+                f"lowpass_hz ({self.ilc.lowpass_hz:g})"
+            )
         if self.ilc.memory < 0:
             raise PrecompError(f"refine.toml [ilc]: memory must be >= 0 (0: every trial), got {self.ilc.memory}")
         if not (self.lti.weight_input >= 0 and self.ilc.weight_input >= 0):
@@ -230,6 +241,49 @@ def lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float, order: int) -> np.n
     return np.asarray(sosfiltfilt(sos, x, axis=0, padlen=max(pad, 0)))
 
 
+# The slow window's edges are blurred over this long (a Gaussian's σ), the scale of the 40 Hz filter's impulse
+# response, so that blending the two filters does not put a step into the update.
+_WINDOW_EDGE_S = 0.01
+
+
+class RobustnessFilter:
+    """The update's zero-phase low-pass Q, its cut-off raised where the target is slow (m in, m out).
+
+    Q(x) = L(x) + w ⊙ (L_c(x) − L(x)), L the Butterworth low-pass at ``cutoff_hz`` (:func:`lowpass`), L_c the
+    same at ``corner_cutoff_hz``, w (N,) in [0, 1] one where the target's path speed is below ``corner_speed_m_s``
+    (corners and reversals), zero where it is faster, its edges blurred over ``_WINDOW_EDGE_S``. Why: where the path
+    is fast the models mispredict the machine's response above about 40 Hz, and a step there diverges; at a corner
+    the error is a spike of a few samples that 40 Hz cannot follow, and the high-frequency change stays local.
+    ``corner_cutoff_hz`` 0 (or a speed of 0) gives L alone. ``target_m`` (N, 2) is stage 2's target Ξ̄.
+    """
+
+    def __init__(
+        self,
+        target_m: np.ndarray,
+        rate_hz: float,
+        cutoff_hz: float,
+        order: int,
+        corner_cutoff_hz: float = 0.0,
+        corner_speed_m_s: float = 0.0,
+    ) -> None:
+        from scipy.ndimage import gaussian_filter1d
+
+        self.rate_hz, self.cutoff_hz, self.order, self.corner_cutoff_hz = rate_hz, cutoff_hz, order, corner_cutoff_hz
+        target = np.asarray(target_m, dtype=float)
+        speed = np.linalg.norm(np.gradient(target, axis=0), axis=1) * rate_hz
+        slow = (speed < corner_speed_m_s).astype(float)
+        w = np.clip(2.0 * gaussian_filter1d(slow, _WINDOW_EDGE_S * rate_hz), 0.0, 1.0)
+        self.weight = w if corner_cutoff_hz > cutoff_hz > 0 and corner_speed_m_s > 0 else np.zeros_like(w)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Q(x) for x (N,) or (N, axes) on the target's N samples."""
+        plain = lowpass(x, self.rate_hz, self.cutoff_hz, self.order)
+        if not self.weight.any():
+            return plain
+        w = self.weight if np.ndim(x) == 1 else self.weight[:, None]
+        return plain + w * (lowpass(x, self.rate_hz, self.corner_cutoff_hz, self.order) - plain)
+
+
 def contour_error(output_m: np.ndarray, contour: Contour) -> np.ndarray:
     """Each output sample's nearest contour point minus the sample (N, 2), m: the contour error as a vector."""
     c = closest(output_m, contour)
@@ -327,15 +381,20 @@ class AnnILC:
         self.settings = settings if settings is not None else refine_settings()
         base = optimizer if optimizer is not None else default_settings()
         self.optimizer = full_horizon(base, start.target.shape[0])
+        cfg = self.settings.ilc
+        self.q = RobustnessFilter(
+            start.target, problem.rate_hz, cfg.lowpass_hz, cfg.lowpass_order, cfg.corner_lowpass_hz,
+            cfg.corner_speed_m_s,
+        )  # fmt: skip
 
     def bias(self, references: Sequence[np.ndarray], measured: Sequence[np.ndarray]) -> np.ndarray:
-        """b = lowpass(ē) (N, 2), m, times ``[ilc] step`` for the stage-2 update (the Gauss-Newton one scales its
-        step on r instead)."""
+        """b = Q(ē) (N, 2), m (Q the :class:`RobustnessFilter`), times ``[ilc] step`` for the stage-2 update (the
+        Gauss-Newton one scales its step on r instead)."""
         cfg = self.settings.ilc
         m = len(references) if cfg.memory <= 0 else cfg.memory
         e = mean_residual(references[-m:], measured[-m:], self.models)
         scale = cfg.step if cfg.update == "stage2" else 1.0
-        return scale * lowpass(e, self.problem.rate_hz, cfg.lowpass_hz, cfg.lowpass_order)
+        return scale * self.q(e)
 
     def update(
         self,
@@ -373,8 +432,8 @@ class AnnILC:
     def _gauss_newton(self, corrected: Sequence[CorrectedModel], r_k: np.ndarray) -> np.ndarray:
         """r_k + step · Q[(JᵀJ + w λ_max I)⁻¹ Jᵀ e] per axis: e the corrected models' error at r_k (``[ilc]
         target``: to stage 2's target Ξ̄, "time_law", or each sample to its nearest contour point, "contour"), J the
-        ANN's Jacobian at r_k, Q the zero-phase low-pass of ``[ilc] lowpass_hz`` (the robustness filter: the models
-        do not predict the machine's response above it)."""
+        ANN's Jacobian at r_k, Q the :class:`RobustnessFilter` (``[ilc] lowpass_hz``, ``corner_lowpass_hz`` where the
+        target is slow: the models do not predict the machine's response above them)."""
         cfg = self.settings.ilc
         y = predict(corrected, r_k)
         e = contour_error(y, self.problem.contour) if cfg.target == "contour" else self.start.target - y
@@ -384,7 +443,7 @@ class AnnILC:
                 for a, m in enumerate(corrected)
             ]
         )
-        return r_k + cfg.step * lowpass(dr, self.problem.rate_hz, cfg.lowpass_hz, cfg.lowpass_order)
+        return r_k + cfg.step * self.q(dr)
 
 
 def dense_jacobian(model: Any, r: np.ndarray) -> np.ndarray:

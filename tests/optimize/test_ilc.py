@@ -19,6 +19,7 @@ from precomp.optimize.ilc import (
     CorrectedModel,
     LiftedILC,
     RefineSettings,
+    RobustnessFilter,
     backtrack,
     gauss_newton_step,
     lifted_response,
@@ -197,6 +198,31 @@ def test_the_settings_are_checked() -> None:
         refine_settings().with_ilc(update="newton")
     with pytest.raises(PrecompError, match="target"):
         refine_settings().with_ilc(target="nearest")
+    with pytest.raises(PrecompError, match="corner_lowpass_hz"):
+        refine_settings().with_ilc(lowpass_hz=40.0, corner_lowpass_hz=20.0)
+    with pytest.raises(PrecompError, match="corner_speed_m_s"):
+        refine_settings().with_ilc(corner_speed_m_s=-0.01)
+
+
+def test_the_robustness_filter_raises_its_cutoff_only_where_the_target_is_slow() -> None:
+    """A path at 0.1 m/s with a 0.2 s stop in the middle: away from the stop Q is the 40 Hz low-pass, within it the
+    120 Hz one (which passes a 60-100 Hz signal that 40 Hz removes); with the corner cut-off 0 Q is 40 Hz alone."""
+    n = 800
+    speed = np.full(n, 0.1)
+    speed[350:430] = 0.0
+    target = np.column_stack([np.cumsum(speed) / RATE, np.zeros(n)])
+    t = np.arange(n) / RATE
+    x = np.column_stack([np.sin(2 * np.pi * 80.0 * t), np.cos(2 * np.pi * 70.0 * t)]) * 1e-6
+    plain = lowpass(x, RATE, 40.0, 2)
+    q = RobustnessFilter(target, RATE, 40.0, 2, corner_cutoff_hz=120.0, corner_speed_m_s=0.02)
+    out = q(x)
+    assert q.weight[360:420].min() == 1.0 and q.weight[:300].max() == 0.0 and q.weight[480:].max() == 0.0
+    np.testing.assert_allclose(out[:300], plain[:300], atol=1e-15)
+    np.testing.assert_allclose(out[370:410], lowpass(x, RATE, 120.0, 2)[370:410], atol=1e-15)
+    assert np.std(out[370:410]) > 5 * np.std(plain[370:410])  # the 70-80 Hz signal passes only in the stop
+    np.testing.assert_allclose(q(x[:, 0]), out[:, 0], atol=1e-15)  # one axis as (N,)
+    off = RobustnessFilter(target, RATE, 40.0, 2, corner_cutoff_hz=0.0, corner_speed_m_s=0.02)
+    np.testing.assert_array_equal(off(x), plain)
 
 
 def test_the_gauss_newton_step_inverts_a_known_response() -> None:
