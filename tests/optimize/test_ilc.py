@@ -206,7 +206,7 @@ def test_the_settings_are_checked() -> None:
 
 def test_the_robustness_filter_raises_its_cutoff_only_where_the_target_is_slow() -> None:
     """A path at 0.1 m/s with a 0.2 s stop in the middle: away from the stop Q is the 40 Hz low-pass, within it the
-    120 Hz one (which passes a 60-100 Hz signal that 40 Hz removes); with the corner cut-off 0 Q is 40 Hz alone."""
+    120 Hz one (which passes a 70-80 Hz signal that 40 Hz removes); with the corner cut-off 0 Q is 40 Hz alone."""
     n = 800
     speed = np.full(n, 0.1)
     speed[350:430] = 0.0
