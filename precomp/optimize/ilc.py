@@ -251,9 +251,10 @@ class RobustnessFilter:
 
     Q(x) = L(x) + w ⊙ (L_c(x) − L(x)), L the Butterworth low-pass at ``cutoff_hz`` (:func:`lowpass`), L_c the
     same at ``corner_cutoff_hz``, w (N,) in [0, 1] one where the target's path speed is below ``corner_speed_m_s``
-    (corners and reversals), zero where it is faster, its edges blurred over ``_WINDOW_EDGE_S``. Why: where the path
-    is fast the models mispredict the machine's response above about 40 Hz, and a step there diverges; at a corner
-    the error is a spike of a few samples that 40 Hz cannot follow, and the high-frequency change stays local.
+    (corners and reversals), zero where it is faster, its edges blurred over ``_WINDOW_EDGE_S``. Why: the models
+    mispredict the machine's response above about 40 Hz (without a low-pass the loop diverges, and 100 Hz along the
+    whole path measured worse than 40), while at a corner the error is a spike of a few samples that 40 Hz cannot
+    follow; the high-frequency change stays local.
     ``corner_cutoff_hz`` 0 (or a speed of 0) gives L alone. ``target_m`` (N, 2) is stage 2's target Ξ̄.
     """
 
