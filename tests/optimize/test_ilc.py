@@ -120,9 +120,11 @@ def test_model_based_ilc_reaches_the_noise_floor_within_the_limits(setup, settin
 
 
 def test_the_default_update_learns_on_the_linear_plant_within_the_limits(setup) -> None:
-    """refine.toml's update (step 0.5 on the latest trial, 40 Hz robustness filter): a third of the first try's
-    error after 4 trials (measured 4.9 → 1.6 × the floor), every reference within the limits."""
+    """refine.toml's update (step 0.5 on the latest trial, the robustness filter at 40 Hz, 100 Hz where the target
+    is slower than 0.02 m/s: most of this slow toy): a third of the first try's error after 4 trials (measured 4.9 →
+    1.6 × the floor, 1.6 with the corner filter off too), every reference within the limits."""
     ilc = AnnILC(setup.problem, (setup.model, setup.model), setup.start, optimizer=OPTIMIZER)
+    assert ilc.q.weight.max() == 1.0  # the package's corner filter is on where the toy is slow
     refs, l2 = trials(setup, ilc, TRIALS)
     assert l2[-1] < 0.5 * l2[0] and l2[-1] < l2[1], l2
     for r in refs:
