@@ -46,13 +46,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # the scripts' own hel
 import numpy as np  # noqa: E402
 from first_try import measure, parts_from, seeds_from  # noqa: E402
 
+from precomp.optimize.ilc import path_speed  # noqa: E402
+
 VARIANTS = ("band-slow", "smooth-slow", "lowpass", "no-reversal")
 
 
 def slowness(target: np.ndarray, rate_hz: float, speed_m_s: float) -> np.ndarray:
     """Per sample of ``target`` (M, 2) m: 1 at standstill, falling linearly to 0 at path speed ``speed_m_s``."""
-    v = np.linalg.norm(np.gradient(target, axis=0), axis=1) * rate_hz
-    return 1.0 - np.clip(v / speed_m_s, 0.0, 1.0)
+    return 1.0 - np.clip(path_speed(target, rate_hz) / speed_m_s, 0.0, 1.0)
 
 
 def band_slow(speed_m_s: float, fraction: float) -> None:

@@ -52,7 +52,7 @@ from precomp.cli._common import resolve_part
 from precomp.geometry import load_part
 from precomp.ident.bundle import ModelBundle
 from precomp.metrics import ContourMetrics, closest, deviation, l1_l2_linf
-from precomp.optimize.ilc import lifted_response, refine_settings
+from precomp.optimize.ilc import lifted_response, path_speed, refine_settings
 from precomp.optimize.pipeline import optimize_contour
 from precomp.optimize.problem import ContourProblem
 from precomp.optimize.settings import default_settings
@@ -73,6 +73,15 @@ def _rms_um(v: np.ndarray) -> float:
 
 def _runs(machine: Any, r: np.ndarray, rate: float, seeds: list[int]) -> np.ndarray:
     return np.stack([machine.run(Trajectory(r, rate_hz=rate), seed=s).measured for s in seeds])
+
+
+def _band_change(rng: np.random.Generator, n: int, band_hz: tuple[float, float], rate: float) -> np.ndarray:
+    """A random change of the reference (n, 2), m: white noise band-passed to ``band_hz`` (zero-phase), 1 µm RMS."""
+    from scipy.signal import butter, sosfiltfilt
+
+    sos = butter(2, list(band_hz), btype="band", fs=rate, output="sos")
+    p = sosfiltfilt(sos, rng.standard_normal((n, 2)), axis=0)
+    return p * (1e-6 / np.sqrt(np.mean(p**2)))
 
 
 def _stats(outputs: np.ndarray, contour: Any) -> dict[str, list[float]]:
@@ -167,17 +176,13 @@ def loop(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
 
 def response(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     """The machine's response to 1 µm band-limited changes of r_0 (same seed) against the models' predictions."""
-    from scipy.signal import butter, sosfiltfilt
-
     rate, n, anns = s.problem.rate_hz, s.r0.shape[0], s.models.sequence_models
     G = lifted_response(s.models.lti, n, rate)
     y0, g0 = _runs(s.machine, s.r0, rate, [1])[0], predict(anns, s.r0)
     rng = np.random.default_rng(5)
     bands = []
     for lo, hi in ((0.3, 3.0), (3.0, 10.0), (10.0, 20.0), (20.0, 40.0), (40.0, 80.0)):
-        sos = butter(2, [lo, hi], btype="band", fs=rate, output="sos")
-        p = sosfiltfilt(sos, rng.standard_normal((n, 2)), axis=0)
-        p *= 1e-6 / np.sqrt(np.mean(p**2))
+        p = _band_change(rng, n, (lo, hi), rate)
         dy = _runs(s.machine, s.r0 + p, rate, [1])[0] - y0
         dg = predict(anns, s.r0 + p) - g0
         dl = (G @ p.T.reshape(-1)).reshape(2, -1).T
@@ -190,7 +195,7 @@ def repeat(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     """``--trials`` updates from r_0, every run with seed ``--seed``: each trial's measured error, where its worst
     sample is (and how fast the target moves there) and the update's α."""
     rate = s.problem.rate_hz
-    speed = np.linalg.norm(np.gradient(s.ilc.start.target, axis=0), axis=1) * rate  # the target's path speed, m/s
+    speed = path_speed(s.ilc.start.target, rate)
     refs, outs, trials = [s.r0], [], []
     for k in range(1, args.trials + 2):
         outs.append(_runs(s.machine, refs[-1], rate, [args.seed])[0])
@@ -207,8 +212,6 @@ def repeat(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
 
 def dither(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     """Odd and even parts of the response to ± 1 µm band-limited changes of r_0, per machine and band."""
-    from scipy.signal import butter, sosfiltfilt
-
     from precomp.machine import load_machine
 
     rate, n = s.problem.rate_hz, s.r0.shape[0]
@@ -218,9 +221,7 @@ def dither(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
         y0 = _runs(machine, s.r0, rate, [1])[0]
         rng = np.random.default_rng(3)
         for lo, hi in ((3.0, 10.0), (10.0, 40.0), (40.0, 80.0), (80.0, 150.0)):
-            sos = butter(2, [lo, hi], btype="band", fs=rate, output="sos")
-            p = sosfiltfilt(sos, rng.standard_normal((n, 2)), axis=0)
-            p *= 1e-6 / np.sqrt(np.mean(p**2))
+            p = _band_change(rng, n, (lo, hi), rate)
             up, down = (_runs(machine, s.r0 + sign * p, rate, [1])[0] - y0 for sign in (1.0, -1.0))
             out.append({"machine": machine.name, "band_hz": [lo, hi], "odd_per_um": _rms_um(0.5 * (up - down)),
                         "even_per_um": _rms_um(0.5 * (up + down))})  # fmt: skip

@@ -246,6 +246,11 @@ def lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float, order: int) -> np.n
 _WINDOW_EDGE_S = 0.01
 
 
+def path_speed(target_m: np.ndarray, rate_hz: float) -> np.ndarray:
+    """The speed along a sampled path (N,), m/s, of its samples (N, 2), m, at ``rate_hz`` (central differences)."""
+    return np.linalg.norm(np.gradient(np.asarray(target_m, dtype=float), axis=0), axis=1) * rate_hz
+
+
 class RobustnessFilter:
     """The update's zero-phase low-pass Q, its cut-off raised where the target is slow (m in, m out).
 
@@ -270,9 +275,7 @@ class RobustnessFilter:
         from scipy.ndimage import gaussian_filter1d
 
         self.rate_hz, self.cutoff_hz, self.order, self.corner_cutoff_hz = rate_hz, cutoff_hz, order, corner_cutoff_hz
-        target = np.asarray(target_m, dtype=float)
-        speed = np.linalg.norm(np.gradient(target, axis=0), axis=1) * rate_hz
-        slow = (speed < corner_speed_m_s).astype(float)
+        slow = (path_speed(target_m, rate_hz) < corner_speed_m_s).astype(float)
         w = np.clip(2.0 * gaussian_filter1d(slow, _WINDOW_EDGE_S * rate_hz), 0.0, 1.0)
         self.weight = w if corner_cutoff_hz > cutoff_hz > 0 and corner_speed_m_s > 0 else np.zeros_like(w)
 
