@@ -183,7 +183,7 @@ def default_limits() -> Limits:
 # --------------------------------------------------------------------------- helpers
 
 
-def _logu(rng: np.random.Generator, lo_hi: Sequence[float]) -> float:
+def log_uniform(rng: np.random.Generator, lo_hi: Sequence[float]) -> float:
     """Log-uniform draw in [lo, hi]."""
     lo, hi = lo_hi
     return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
@@ -337,10 +337,10 @@ def _segment_limits(
     rng: np.random.Generator, rc: RandomSettings, vcap: float, acap: float
 ) -> tuple[float, float, float]:
     """Velocity (m/s), acceleration (m/s²) and jerk (m/s³) limits of one random segment."""
-    vmax = min(_logu(rng, rc.velocity_m_s), vcap)
+    vmax = min(log_uniform(rng, rc.velocity_m_s), vcap)
     high = rng.random() < rc.high_acceleration_fraction
-    amax = min(_logu(rng, rc.high_acceleration_m_s2 if high else rc.acceleration_m_s2), acap)
-    return vmax, amax, _logu(rng, rc.jerk_m_s3)
+    amax = min(log_uniform(rng, rc.high_acceleration_m_s2 if high else rc.acceleration_m_s2), acap)
+    return vmax, amax, log_uniform(rng, rc.jerk_m_s3)
 
 
 def _next_waypoint(
@@ -348,7 +348,7 @@ def _next_waypoint(
 ) -> np.ndarray:
     """A waypoint a random distance away in a random (sometimes axis-parallel) direction, inside [lo, hi]."""
     for _ in range(20):
-        d = _logu(rng, rc.step_m)
+        d = log_uniform(rng, rc.step_m)
         if rng.random() < rc.axis_aligned_fraction:
             direction = np.zeros(len(p))
             direction[rng.integers(len(p))] = rng.choice([-1.0, 1.0])
@@ -427,7 +427,7 @@ def shapes(
         sharp = timelaw or bool(rng.random() < sc.sharp_fraction)
         if sharp:
             # the paper's baseline on a part: constant speed, starting with a velocity step
-            speed = min(_logu(rng, sc.sharp_speed_m_s), vcap)
+            speed = min(log_uniform(rng, sc.sharp_speed_m_s), vcap)
             names = list(sc.sharp_weights)
             w = np.array([sc.sharp_weights[k] for k in names], dtype=float)
             sharp_kind = names[int(rng.choice(len(names), p=w / w.sum()))]
@@ -450,13 +450,13 @@ def shapes(
                 np.zeros(2),
                 path[0],
                 np.zeros(2),
-                min(_logu(rng, sc.transfer_velocity_m_s), vcap),
-                min(_logu(rng, sc.transfer_acceleration_m_s2), acap),
-                _logu(rng, sc.transfer_jerk_m_s3),
+                min(log_uniform(rng, sc.transfer_velocity_m_s), vcap),
+                min(log_uniform(rng, sc.transfer_acceleration_m_s2), acap),
+                log_uniform(rng, sc.transfer_jerk_m_s3),
             )
             b.add(move.duration, _sample(move), path[0])
         if timelaw:
-            a_law = min(_logu(rng, sc.timelaw_acceleration_m_s2), acap)
+            a_law = min(log_uniform(rng, sc.timelaw_acceleration_m_s2), acap)
             info.update(_traverse_timelaw(b, rng, path, speed, a_law, sc))
             b.hold(float(rng.uniform(0.05, 0.3)))
         elif sharp:
@@ -464,8 +464,8 @@ def shapes(
             b.hold(float(rng.uniform(0.05, 0.3)))
         else:
             # tangential (ramp) and normal (curve) acceleration are each capped at half the limit
-            a_ramp = min(_logu(rng, sc.ramp_acceleration_m_s2), acap / 2)
-            _traverse(b, path, speed, a_ramp, _logu(rng, sc.ramp_jerk_m_s3))
+            a_ramp = min(log_uniform(rng, sc.ramp_acceleration_m_s2), acap / 2)
+            _traverse(b, path, speed, a_ramp, log_uniform(rng, sc.ramp_jerk_m_s3))
         drawn.append(info)
     out = b.trajectory({"excitation": "shapes", "shapes": drawn, "duration_s": b.t})
     # the constant-speed sharp shapes may make the setpoint limiter act; time-law shapes stay within all limits
@@ -570,7 +570,7 @@ def _round_corners(rng: np.random.Generator, verts: np.ndarray, sc: ShapeSetting
         if rng.random() < sc.contour_sharp_corner_fraction or abs(turn) < 1e-3:
             pts.append(v)
             continue
-        fillet = min(_logu(rng, sc.contour_fillet_m), tangent_max / math.tan(abs(turn) / 2))
+        fillet = min(log_uniform(rng, sc.contour_fillet_m), tangent_max / math.tan(abs(turn) / 2))
         d = fillet * math.tan(abs(turn) / 2)
         t_in = v - d * u_in
         left = np.array([-u_in[1], u_in[0]]) * math.copysign(1.0, turn)
@@ -624,10 +624,10 @@ def _traverse_timelaw(
     s = np.linspace(0.0, s_knots[-1], n)
     xy = np.column_stack([np.interp(s, s_knots, path[:, i]) for i in range(2)])
     law = kinematic_time_law(s, xy, a_max, v_max)
-    rms = _logu(rng, sc.timelaw_correction_m)
-    width = _logu(rng, sc.timelaw_correction_s)
+    rms = log_uniform(rng, sc.timelaw_correction_m)
+    width = log_uniform(rng, sc.timelaw_correction_s)
     n_samples = math.floor(law.total_s * b.rate) + 1
-    correction = _smooth_noise(rng, n_samples, width * b.rate, rms)
+    correction = smooth_noise(rng, n_samples, width * b.rate, rms)
 
     def at(tau: np.ndarray) -> np.ndarray:
         pos = np.column_stack([np.interp(np.interp(tau, law.t, s), s_knots, path[:, i]) for i in range(2)])
@@ -643,7 +643,7 @@ def _traverse_timelaw(
     }
 
 
-def _smooth_noise(rng: np.random.Generator, n: int, width_samples: float, rms: float) -> np.ndarray:
+def smooth_noise(rng: np.random.Generator, n: int, width_samples: float, rms: float) -> np.ndarray:
     """(n, 2) Gaussian-smoothed white noise of per-axis RMS ``rms`` (m), tapered to 0 at both ends (Hann edges)."""
     from scipy.ndimage import gaussian_filter1d
 
@@ -685,10 +685,10 @@ def _draw_shape(
 
     The centripetal acceleration at its tightest curve is at most ``acap`` (m/s²).
     """
-    radius = min(_logu(rng, sc.radius_m), 0.5 * float(np.min(hi - lo)))
+    radius = min(log_uniform(rng, sc.radius_m), 0.5 * float(np.min(hi - lo)))
     centre = np.array([rng.uniform(lo[i] + radius, hi[i] - radius) for i in range(2)])
-    speed = min(_logu(rng, sc.speed_m_s), vcap)
-    a_curve = min(_logu(rng, sc.curve_acceleration_m_s2), acap)
+    speed = min(log_uniform(rng, sc.speed_m_s), vcap)
+    a_curve = min(log_uniform(rng, sc.curve_acceleration_m_s2), acap)
     phi0 = rng.uniform(0, 2 * math.pi)
     ccw = bool(rng.random() < 0.5)
     info: dict[str, Any] = {"kind": kind, "centre_m": centre.round(6).tolist(), "radius_m": round(radius, 6)}

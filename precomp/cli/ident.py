@@ -176,7 +176,11 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
         "--generations",
         type=int,
         default=1,
-        help="training -> optimization -> retraining cycles (the paper's 3.3.2; > 1 needs precomp.optimize)",
+        help=(
+            "training -> optimization -> further training cycles (the paper's 3.3.2): each generation's models "
+            "optimize random contours that are run on the machine, then every network trains further on the data "
+            "plus those runs (settings: generations.toml; > 1 needs precomp.optimize)"
+        ),
     )
     check.add_machine_option(p, "the one recorded in the runs")
     p.add_argument(
@@ -184,13 +188,13 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
         type=Path,
         default=None,
         metavar="DIR",
-        help="models already trained on DATA that stand for generation 1 (with --generations >= 2)",
+        help="models already trained on DATA that stand for generation 1, members included (with --generations >= 2)",
     )
     p.add_argument(
         "--members",
         type=int,
         default=1,
-        help="models per axis, from seeds SEED, SEED+1, ...: the optimizer uses their mean (default 1)",
+        help="generation 1's models per axis, from seeds SEED, SEED+1, ...: the optimizer uses their mean (default 1)",
     )
     p.add_argument("--json", action="store_true", help="print the metadata as one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -719,6 +719,51 @@ class AxisModel:
         )
         return self
 
+    def fit_further(
+        self,
+        train: Sequence[tuple[np.ndarray, np.ndarray]],
+        val: Sequence[tuple[np.ndarray, np.ndarray]],
+        epochs: int,
+        lr: float,
+        report: dict[str, Sequence[tuple[np.ndarray, np.ndarray]]] | None = None,
+    ) -> dict[str, Any]:
+        """Train the fitted network further from its weights: the paper's "train the ANN further" (§3.3.2).
+
+        ``train`` and ``val``: (reference, measured) pairs (m, 400 Hz), the early-stopping split; the normalisation
+        and the fixed linear part stay as :meth:`fit_series` set them, so that only the MLP moves. Adam starts
+        again with ``lr`` and the warm-up/cosine schedule over ``epochs``. Returns a record for the metadata:
+        ``epochs_run``, ``lr``, ``n_train_samples``, ``train_time_s`` and, per ``report`` name, the error on those
+        pairs (``mean_um``, ``std_um``, ``rms_um``, ``max_um``) before and after.
+        """
+        import torch
+
+        if self.net_ is None:
+            raise PrecompError("the ANN model is not trained or loaded: nothing to train further")
+        report = dict(report or {})
+        held = {name: _Samples(pairs, self.history, self.lag) for name, pairs in report.items() if pairs}
+        before = {name: _error_summary(self._errors(s)) for name, s in held.items()}
+        train_s, val_s = _Samples(train, self.history, self.lag), _Samples(val, self.history, self.lag)
+        old_threads = torch.get_num_threads()
+        if self.threads > 0:
+            torch.set_num_threads(self.threads)
+        t_start = time.perf_counter()
+        try:
+            net = self.net_.train()
+            best = self._train(net, train_s, val_s, str(next(net.parameters()).device), epochs, lr)
+            net.load_state_dict(best)
+        finally:
+            torch.set_num_threads(old_threads)
+        self.net_, self._infer = net.eval(), None
+        after = {name: _error_summary(self._errors(s)) for name, s in held.items()}
+        return {
+            "epochs_run": len(self.history_),
+            "lr": float(lr),
+            "n_train_samples": len(train_s),
+            "train_time_s": time.perf_counter() - t_start,
+            "error_before": before,
+            "error_after": after,
+        }
+
     def _set_normalisation(self, net: Any, train: _Samples) -> None:
         """Per-input offsets and scales and the output's from a seeded subsample of the training windows."""
         import torch
@@ -750,10 +795,18 @@ class AxisModel:
             y = y - _linear_predict(net, s)
         return ((y - float(net.out_offset)) / float(net.out_scale)).astype(np.float32)
 
-    def _train(self, net: Any, train: _Samples, val: _Samples, device: str) -> dict[str, Any]:
-        """Adam + warm-up/cosine learning rate, MSE, early stopping on validation; returns the best state."""
+    def _train(
+        self, net: Any, train: _Samples, val: _Samples, device: str, epochs: int | None = None, lr: float | None = None
+    ) -> dict[str, Any]:
+        """Adam + warm-up/cosine learning rate, MSE, early stopping on validation; returns the best state.
+
+        ``epochs`` and ``lr`` default to the model's own (:meth:`fit_further` passes its own).
+        """
         import torch
         from tqdm import tqdm
+
+        epochs = self.epochs if epochs is None else int(epochs)
+        lr = self.lr if lr is None else float(lr)
 
         seq = torch.as_tensor(train.seq, dtype=torch.float32, device=device)
         view = seq.unfold(0, self.history, 1)  # a view: no copy of history x the data
@@ -769,7 +822,7 @@ class AxisModel:
         n = len(train)
         bs = min(self.batch_size, n)
         steps_per_epoch = max(1, n // bs)  # drop the last partial batch: equal-size steps
-        total = steps_per_epoch * self.epochs
+        total = steps_per_epoch * epochs
         warmup = max(1, int(self.warmup_fraction * total))
         final = self.lr_final_ratio
 
@@ -789,14 +842,14 @@ class AxisModel:
             draw_weights = torch.as_tensor(w, dtype=torch.float64)
 
         t0 = time.perf_counter()
-        opt = torch.optim.Adam(net.parameters(), lr=self.lr)
+        opt = torch.optim.Adam(net.parameters(), lr=lr)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
         gen = torch.Generator(device="cpu").manual_seed(self.seed)
         best_state = copy.deepcopy(net.state_dict())
         best_val = math.inf
         since_best = 0
         self.history_ = []
-        bar = tqdm(range(self.epochs), desc="train", unit="epoch", file=sys.stderr, disable=not self.progress)
+        bar = tqdm(range(epochs), desc="train", unit="epoch", file=sys.stderr, disable=not self.progress)
         for epoch in bar:
             net.train()
             if draw_weights is None:
@@ -1050,6 +1103,16 @@ class AxisModel:
         model.meta = meta
         model.validation_ = dict(meta.get("validation", {}))
         return model
+
+
+def _error_summary(err: np.ndarray) -> dict[str, float]:
+    """Mean, std, RMS and largest magnitude (µm) of prediction errors in m."""
+    return {
+        "mean_um": float(err.mean() * 1e6),
+        "std_um": float(err.std() * 1e6),
+        "rms_um": float(np.sqrt(np.mean(err**2)) * 1e6),
+        "max_um": float(np.abs(err).max() * 1e6),
+    }
 
 
 def state_checksum(state: dict[str, Any]) -> str:

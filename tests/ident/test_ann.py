@@ -524,3 +524,25 @@ def test_training_series_are_the_limited_setpoints_where_the_limiter_acted():
     np.testing.assert_array_equal(ann.axis_series(run, "x", limited=False)[0], r[:, 0])
     calm = _run(300, 3)  # the limiter never acted: the reference itself
     np.testing.assert_array_equal(ann.axis_series(calm, "y")[0], calm.reference.r[:, 1])
+
+
+def test_training_further_moves_the_mlp_only_and_learns_the_new_runs(trained: ann.AxisModel):
+    """fit_further (the training generations): from the fitted weights, normalisation and linear part kept, it learns
+    what the new runs add (here a direction-dependent 10 µm offset the model does not predict)."""
+    model = ann.AxisModel.from_state(trained.state())
+
+    def pair(seed: int) -> tuple[np.ndarray, np.ndarray]:
+        r = _reference(1200, seed)
+        return r, trained.predict(r) + 10e-6 * np.tanh(np.gradient(r) * RATE / 0.01)
+
+    pairs = [pair(seed) for seed in range(40, 45)]
+    record = model.fit_further(pairs[:4], pairs[4:], epochs=8, lr=3e-3, report={"new": pairs[4:]})
+    assert record["epochs_run"] >= 1 and record["n_train_samples"] == 4 * 1200
+    assert record["error_after"]["new"]["rms_um"] < 0.5 * record["error_before"]["new"]["rms_um"]
+    before, after = trained.numpy_weights(), model.numpy_weights()
+    for key in ("lin_w", "in_offset", "in_scale", "per_w", "dir_w"):
+        np.testing.assert_array_equal(before[key], after[key])
+    assert before["out_scale"] == after["out_scale"] and before["lin_b"] == after["lin_b"]
+    assert not np.array_equal(before["layers"][0][0], after["layers"][0][0])
+    with pytest.raises(PrecompError, match="not trained"):
+        ann.AxisModel(**SMALL).fit_further(pairs[:1], pairs[1:2], epochs=1, lr=1e-3)
