@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # Rebuild the shipped default models for the default simulated stage from nothing, reproducibly:
-# collect -> identify -> train three networks per axis (seeds SEED, SEED+1, SEED+2; the optimizer uses their mean).
+# collect -> identify -> train three networks per axis (seeds SEED, SEED+1, SEED+2; the optimizer uses their mean)
+# -> one training generation (the networks trained further on runs of contours they optimised, the paper's 3.3.2).
 # Same seed, same data, same models (CPU, one torch thread per axis) on one machine; on another CPU the C library's
 # libm variants can differ in the last bit and the simulated data with them: models of the same quality, not the
 # same bytes (models/README.md says what was measured).
 #   scripts/build_default_models.sh [MODELS_DIR] [DATA_DIR]
-# Takes about 1 h 10 min on 2 cores (collect 1.5-2.5 min, identify 1.5 min, each member's two axes trained in
-# parallel 17-22 min, validation 1 min).
+# Takes about 1 h 30 min on 2 cores (collect 1.5-2.5 min, identify 1.5 min, each member's two axes trained in
+# parallel 17-22 min, the generation's 240 contours 7 min and its further training 8 min, validation 1 min).
 set -euo pipefail
 models=${1:-models}
 data=${2:-data/default}
@@ -17,5 +18,11 @@ precomp collect -o "$data" --minutes 300 --seed "$seed" --workers 2
 # --order 4: the order every shipped result was measured with (identify now chooses the order from the data, 8 on
 # these data; docs/identification.md "The LTI model's order" has what that changes)
 precomp identify "$data" -o "$models/lti.json" --order 4
-precomp train "$data" -o "$models" --seed "$seed" --threads 1 --workers 2 --members 3
+gen1="$data/models_generation_1"
+mkdir -p "$gen1" && cp "$models/lti.json" "$gen1/"
+precomp train "$data" -o "$gen1" --seed "$seed" --threads 1 --workers 2 --members 3
+# generation 2 (docs/identification.md, "Training generations": a third was measured worse); its contours' runs go
+# to $models/generation_1/, which is not shipped
+precomp train "$data" -o "$models" --seed "$seed" --workers 2 --generations 2 --initial-models "$gen1"
+rm -rf "$models/generation_1"
 precomp validate-models --models "$models" --data "$data"

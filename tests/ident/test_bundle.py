@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -74,8 +75,12 @@ def _nan(state) -> None:
     [
         (_swap, "ann_x.pt: holds the model of axis 'y', expected axis 'x'"),
         (_corrupt, "ann_x.pt: "),
-        (lambda f: _edit_state(f, _resize), "ann_x.pt: the model does not match the checksum"),
-        (lambda f: _edit_state(f, _nan), "ann_x.pt: the model does not match the checksum"),
+        # the file's own checksum (files written since it exists, the shipped ones too) or metadata.json's
+        (
+            lambda f: _edit_state(f, _resize),
+            "ann_x.pt: the model(?:'s content)? does not match (?:the|its own) checksum",
+        ),
+        (lambda f: _edit_state(f, _nan), "ann_x.pt: the model(?:'s content)? does not match (?:the|its own) checksum"),
         (lambda f: (f / "lti.json").write_bytes(os.urandom(300)), "lti.json: cannot read LTI model"),
         (
             lambda f: (f / "lti.json").write_text((f / "lti.json").read_text().replace("-281.05", "-281.06")),
@@ -85,7 +90,7 @@ def _nan(state) -> None:
 )
 def test_damaged_or_swapped_models_are_refused_naming_the_file(folder: Path, machine, damage, message) -> None:
     damage(folder)
-    with pytest.raises(PrecompError, match=message.replace("(", r"\(").replace(")", r"\)")) as info:
+    with pytest.raises(PrecompError, match=message if "(?:" in message else re.escape(message)) as info:
         ModelBundle.load(folder, machine)
     assert "\n" not in str(info.value)
 
@@ -95,6 +100,7 @@ def test_resized_or_nan_tensor_without_checksums_is_refused(folder: Path) -> Non
 
     for change, message in ((_resize, "not a usable precomp ANN model"), (_nan, "holds NaN or infinite values")):
         state = torch.load(REPO / "models" / "ann_x.pt", weights_only=True)
+        state["meta"].pop("checksum", None)  # a file from before the checksums
         change(state)
         with pytest.raises(PrecompError, match=message):
             AxisModel.from_state(state, source="ann_x.pt")
