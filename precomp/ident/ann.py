@@ -659,11 +659,8 @@ class AxisModel:
         net = self._new_net()
         _fit_linear_part(net, train, self.history)
         err = _linear_predict(net, val) + val.seq[val.starts + self.history - 1] - val.target
-        return {
-            "std_um": float(err.std() * 1e6),
-            "rms_um": float(np.sqrt(np.mean(err**2)) * 1e6),
-            "max_um": float(np.abs(err).max() * 1e6),
-        }
+        summary = _error_summary(err)
+        return {k: summary[k] for k in ("std_um", "rms_um", "max_um")}
 
     def fit_series(
         self, series: Sequence[tuple[np.ndarray, np.ndarray]], names: Sequence[str] | None = None
@@ -700,10 +697,9 @@ class AxisModel:
         self._infer = None
         err = self._errors(val)
         run_names = list(names) if names is not None else [str(k) for k in range(len(series))]
+        summary = _error_summary(err)
         self.validation_ = {
-            "mean_um": float(err.mean() * 1e6),
-            "std_um": float(err.std() * 1e6),
-            "rms_um": float(np.sqrt(np.mean(err**2)) * 1e6),
+            **{k: summary[k] for k in ("mean_um", "std_um", "rms_um")},
             "n_samples": len(val),
             "runs": [run_names[k] for k in val_idx],
         }

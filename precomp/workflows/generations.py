@@ -364,22 +364,27 @@ def _further_axis(task: tuple[Any, ...]) -> list[dict[str, Any]]:
     axis, models_dir, entries, data_paths, generation_paths, cfg, generation, progress = task
     data = [Path(p) for p in data_paths]
     gens = [Path(p) for p in generation_paths]
+    read: dict[tuple[Path, float, bool], tuple[np.ndarray, np.ndarray]] = {}  # each log read once for all members
+
+    def pairs(paths: list[Path], m: AxisModel) -> list[tuple[np.ndarray, np.ndarray]]:
+        for p in paths:
+            if (p, m.rate_hz, m.limited_setpoints) not in read:
+                read[p, m.rate_hz, m.limited_setpoints] = axis_series(read_run(p), axis, m.rate_hz, m.limited_setpoints)
+        return [read[p, m.rate_hz, m.limited_setpoints] for p in paths]
+
     states = []
     for entry in entries:
         model = AxisModel.load(Path(models_dir) / entry["file"], axis=axis, checksum=entry["checksum"])
         model.progress = progress
-
-        def pairs(paths: list[Path], m: AxisModel = model) -> list[tuple[np.ndarray, np.ndarray]]:
-            return [axis_series(read_run(p), axis, m.rate_hz, m.limited_setpoints) for p in paths]
-
         train_idx, val_idx = split_runs(len(data), model.val_fraction, model.seed)
         rng = np.random.default_rng(np.random.SeedSequence([model.seed, generation]))
         replay = [data[k] for k in train_idx if rng.random() < cfg.replay_fraction]
-        held = [p for p in gens if _held_out(p, model.val_fraction)]
-        gen_train = pairs([p for p in gens if not _held_out(p, model.val_fraction)])
-        data_val, gen_val = pairs([data[k] for k in val_idx]), pairs(held)
+        held = [_held_out(p, model.val_fraction) for p in gens]
+        gen_train = pairs([p for p, h in zip(gens, held, strict=True) if not h], model)
+        gen_val = pairs([p for p, h in zip(gens, held, strict=True) if h], model)
+        data_val = pairs([data[k] for k in val_idx], model)
         record = model.fit_further(
-            pairs(replay) + gen_train * cfg.repeat,
+            pairs(replay, model) + gen_train * cfg.repeat,
             data_val + gen_val,
             cfg.epochs,
             cfg.lr,
