@@ -108,6 +108,8 @@ class Stage2Settings:
     aim_band_fraction: float
     smooth_weight: float
     end_samples: int
+    start_lead_s: float
+    start_rest_m_s: float
     full_horizon_max_samples: int
     window_samples: int
     overlap_samples: int
@@ -156,6 +158,11 @@ class Stage2Settings:
             raise PrecompError(f"stage 2: aim_band_fraction must be in (0, 1], got {self.aim_band_fraction}")
         if self.smooth_weight < 0:
             raise PrecompError(f"stage 2: smooth_weight must be >= 0, got {self.smooth_weight}")
+        if self.start_lead_s < 0 or not self.start_rest_m_s > 0:
+            raise PrecompError(
+                f"stage 2: need start_lead_s >= 0 and start_rest_m_s > 0, got {self.start_lead_s}, "
+                f"{self.start_rest_m_s}"
+            )
 
 
 @dataclass(frozen=True)

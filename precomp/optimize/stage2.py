@@ -467,6 +467,7 @@ class _Problem:
     limits: Limits
     rate_hz: float
     cfg: Stage2Settings
+    start_sign: np.ndarray  # (M − 1, 2): per step, the sign an axis's reference may not step against (0: free)
 
     @property
     def M(self) -> int:
@@ -592,6 +593,11 @@ class _WindowNLP:
         for order, bound in ((1, vlim), (2, alim)):
             A, c = _difference_rows(var, base, order, self.nx)
             lin.add(A, c, -bound, bound, on_input=True)
+        sign = pb.start_sign[s : e - 1, a]  # no pull-back before the target starts the axis (window's own steps)
+        held = sign != 0
+        if held.any():
+            A, c = _difference_rows(i0 + np.arange(L), base_r[:, a] * UM, 1, self.nx)
+            lin.add(A[held], c[held], np.where(sign > 0, 0.0, -np.inf)[held], np.where(sign < 0, 0.0, np.inf)[held])
 
     def _variable_bounds(self) -> None:
         """r and γ in the workspace (r a margin inside it), σ ≥ 0."""
@@ -1019,7 +1025,33 @@ def problem_of(
         problem.limits,
         problem.rate_hz,
         cfg,
+        np.column_stack(
+            [
+                start_directions(start.target[:, a], problem.rate_hz, cfg.start_rest_m_s, cfg.start_lead_s)
+                for a in (0, 1)
+            ]
+        ),
     )
+
+
+def start_directions(target_1d: np.ndarray, rate_hz: float, rest_m_s: float, lead_s: float) -> np.ndarray:
+    """Per step k of one axis's target (M − 1,): the sign of the axis's next move where the target holds the axis
+    at rest (slower than ``rest_m_s``, m/s) and starts it within ``lead_s`` s, else 0 (``[stage2] start_lead_s``)."""
+    step = np.diff(np.asarray(target_1d, dtype=float))
+    out = np.zeros(step.size)
+    lead = int(round(lead_s * rate_hz))
+    if lead <= 0 or step.size == 0:
+        return out
+    moving = np.flatnonzero(np.abs(step) * rate_hz > rest_m_s)
+    if moving.size == 0:
+        return out
+    k = np.arange(step.size)
+    at = np.searchsorted(moving, k)  # the first moving step at or after k
+    has_next = at < moving.size
+    nxt = moving[np.minimum(at, moving.size - 1)]
+    held = has_next & (nxt != k) & (nxt - k <= lead)
+    out[held] = np.sign(step[nxt[held]])
+    return out
 
 
 @contextmanager

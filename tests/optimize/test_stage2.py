@@ -17,6 +17,7 @@ from precomp.optimize.stage2 import (
     penalised,
     predict,
     solve_stage2,
+    start_directions,
     target_deviation,
 )
 from precomp.trajectory import Limits, Trajectory, check_limits
@@ -192,6 +193,42 @@ def test_aim_band_fraction_penalises_beyond_that_share_of_the_tolerance(fir, cor
     assert worst(quarter) < 0.25 * TOL * 1.05 < 0.4 * TOL < worst(full)
     with pytest.raises(PrecompError, match="aim_band_fraction"):
         small_config(aim_band_fraction=0.0)
+
+
+def test_start_directions_mark_the_rest_before_each_start():
+    """The steps where an axis rests and starts within the lead get the sign of its coming move, no others."""
+    rate = 400.0
+    rest, rise, hold, fall = np.zeros(30), np.linspace(0, 1e-3, 20)[1:], np.full(10, 1e-3), np.linspace(1e-3, 0, 20)[1:]
+    x = np.concatenate([rest, rise, hold, fall])
+    sign = start_directions(x, rate, 1e-3, 0.05)  # 0.05 s = 20 steps
+    expected = np.zeros(x.size - 1)
+    expected[9:29] = 1.0  # the 20 resting steps before the rise (step 29 is the rise's first)
+    expected[48:58] = -1.0  # the hold is shorter than the lead: all of it
+    np.testing.assert_array_equal(sign, expected)
+    assert not start_directions(x, rate, 1e-3, 0.0).any()  # 0 turns it off
+    assert not start_directions(np.zeros(50), rate, 1e-3, 0.05).any()  # never starts
+
+
+def test_no_pull_back_before_an_axis_starts(fir, corner):
+    """start_lead_s: stage 2's reference does not step an axis against its coming move while it waits to start;
+    without it the toy's optimum pulls y back by several µm there."""
+    target, alpha = corner
+
+    def pull_back_um(res):
+        worst = 0.0
+        for a in (0, 1):
+            sign = start_directions(target[:, a], 400.0, 1e-3, 0.05)
+            worst = max(worst, float(np.max(-sign * np.diff(res.r[:, a]))) * 1e6)
+        return worst
+
+    free = _run((fir, fir), target, alpha, start_lead_s=0.0)
+    held = _run((fir, fir), target, alpha, start_lead_s=0.05, start_rest_m_s=1e-3)
+    assert free.improved and held.improved
+    assert pull_back_um(free) > 2.0
+    assert pull_back_um(held) < 1e-3  # the QP's tolerance
+    assert held.l2_m() < 2 * free.l2_m()
+    with pytest.raises(PrecompError, match="start_lead_s"):
+        small_config(start_lead_s=-0.01)
 
 
 def test_limits_of_the_machine_hold_strictly(fir, corner):
