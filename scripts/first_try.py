@@ -1,7 +1,7 @@
 """The first try across parts and machine seeds: is the tolerance held on every run, and how much is gained?
 
 Usage: python scripts/first_try.py [--parts all|NAME,...|FILE.svg,...] [--amax 1,3] [--seeds 0-5]
-       [--models DIR] [--results DIR [--results-name first_try.json]] [--json]
+       [--models DIR] [--stage2 KEY=VALUE ...] [--results DIR [--results-name first_try.json]] [--json]
 
 Each part (bundled names, ``all`` = every bundled part, or SVG files: parts nobody tuned precomp on) is optimized
 once per a_max with the shipped models (``precomp optimize``'s job: every contour, svg order), then the program and
@@ -56,18 +56,41 @@ def parts_from(text: str) -> list[str]:
     return out
 
 
-def measure(source: str, a_max: float, seeds: list[int], models_dir: str | None) -> dict[str, Any]:
-    """One record: the part optimized at ``a_max`` once, run with every seed (µm, %, s)."""
+def stage2_changes(pairs: list[str]) -> dict[str, Any]:
+    """``["start_lead_s=0.1", ...]`` → {"start_lead_s": 0.1, ...}: numbers, true/false, or the text itself."""
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"first_try.py: error: --stage2 takes KEY=VALUE, got {pair!r}")
+        value: Any = {"true": True, "false": False}.get(text.lower(), text)
+        for kind in (int, float):
+            try:
+                value = kind(text)
+                break
+            except ValueError:
+                pass
+        out[key] = value
+    return out
+
+
+def measure(
+    source: str, a_max: float, seeds: list[int], models_dir: str | None, stage2: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """One record: the part optimized at ``a_max`` once (``stage2``: [stage2] keys changed), run with every seed
+    (µm, %, s)."""
     from precomp.geometry import load_part
     from precomp.ident.bundle import ModelBundle
     from precomp.job import job_config
     from precomp.optimize.problem import ContourProblem
+    from precomp.optimize.settings import default_settings
     from precomp.workflows.job import optimize_job, run_job
 
     machine, models = ModelBundle.load_with_machine(models_dir)
     part = load_part(source, limits=machine.limits)
     t0 = time.perf_counter()
-    job = optimize_job(part, machine, a_max=a_max, models=models)
+    settings = default_settings().with_stage2(**stage2) if stage2 else None
+    job = optimize_job(part, machine, a_max=a_max, models=models, settings=settings)
     solve_s = time.perf_counter() - t0
     traced = [part.contours[k] for k in job.program.contours]
     first = ContourProblem.create(traced[0], machine.limits, a_max, None, job.tol_m, models.rate_hz)
@@ -104,15 +127,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--amax", default="1,3", help="output acceleration limits, m/s² (comma list)")
     ap.add_argument("--seeds", default="0-5", help="machine seeds: a range A-B or a comma list")
     ap.add_argument("--models", default=None, help="model folder (default: the shipped models)")
+    ap.add_argument(
+        "--stage2", action="append", default=[], metavar="KEY=VALUE", help="an optimize.toml [stage2] key changed"
+    )
     ap.add_argument("--results", type=Path, default=None, help="write DIR/first_try.json (docs/results/ format)")
     ap.add_argument("--results-name", default="first_try.json", help="the file's name in DIR (default first_try.json)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     seeds, amax = seeds_from(args.seeds), [float(a) for a in args.amax.split(",")]
+    stage2 = stage2_changes(args.stage2)
     rows = []
     for source in parts_from(args.parts):
         for a in amax:
-            row = measure(source, a, seeds, args.models)
+            row = measure(source, a, seeds, args.models, stage2)
             rows.append(row)
             print(
                 f"{row['part']} a_max {a:g}: measured L∞ worst {row['measured_linf_um_worst']:.1f} µm "
@@ -124,7 +151,10 @@ def main(argv: list[str] | None = None) -> int:
     command = f"python scripts/first_try.py --parts {args.parts} --amax {args.amax} --seeds {args.seeds}"
     if args.models:
         command += f" --models {args.models}"
+    command += "".join(f" --stage2 {kv}" for kv in args.stage2)
     models = f"models {args.models}" if args.models else "shipped models"
+    if stage2:
+        models += ", [stage2] " + ", ".join(f"{k} = {v}" for k, v in stage2.items())
     met = sum(r["criteria_met"] for r in rows)
     result = results(
         "The first try: the tolerance on every seed, the gain over the same-time baseline",

@@ -31,6 +31,11 @@ minus their mean) spreads its power over frequency.
 ``repeat``: the update alone, without run-to-run noise: K trials and updates from the first try, every run with
 the same seed, so that what changes from trial to trial is only what the update did.
 
+``--secant-gain SIGMA`` (gauss_newton, tried and not kept: docs/results/settings_history.md): from the second update
+on, the Gauss-Newton step goes through diag(g) J instead of J, g the machine's local gain on the models' predicted
+change between the last two trials, g = (G(m p) + λ²) / (G(p²) + λ²) per axis and sample (p = γ(r_k) − γ(r_{k−1}),
+m = y_k − y_{k−1}, G a Gaussian smoothing of SIGMA samples, λ = ``--secant-lambda-um``), clipped to [0.25, 2].
+
 Updates (``--update``): ``gauss_newton`` and ``stage2`` (``--method ann`` with that ``[ilc] update``) and ``lti``.
 Options change refine.toml's ``[ilc]`` / ``[lti]`` (``--step``, ``--lowpass``, ``--ilc KEY=VALUE``) and stage 2's
 settings for ``stage2`` (``--solver``, ``--aim-band``, ``--smooth``, ``--max-iter``). Seeded and deterministic;
@@ -61,6 +66,45 @@ from precomp.trajectory import Trajectory
 from precomp.workflows import refine as wf
 
 KINDS = {"update": str, "target": str, "memory": int, "lowpass_order": int}
+SECANT_CLIP = (0.25, 2.0)
+
+
+def secant_gains(models: Any, refs: list[np.ndarray], outs: list[np.ndarray], sigma: float, lam_m: float) -> Any:
+    """Per axis (N,) the machine's local gain on the models' predicted change between the last two trials, or None
+    before the second trial (``--secant-gain``)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    if len(refs) < 2:
+        return None
+    p = predict(models, refs[-1]) - predict(models, refs[-2])
+    m = outs[-1] - outs[-2]
+    g = (gaussian_filter1d(m * p, sigma, axis=0) + lam_m**2) / (gaussian_filter1d(p * p, sigma, axis=0) + lam_m**2)
+    return np.clip(g, *SECANT_CLIP)
+
+
+def with_secant_gain(ilc: Any, sigma: float, lam_m: float) -> None:
+    """Patch ``ilc`` (an AnnILC, gauss_newton) so that its step goes through diag(g) J (``--secant-gain``)."""
+    from precomp.optimize import ilc as ilc_mod
+
+    plain_update = ilc.update
+    ilc.gains = None
+
+    def update(references: Any, measured: Any, progress: Any = None) -> Any:
+        ilc.gains = secant_gains(ilc.models, list(references), list(measured), sigma, lam_m)
+        return plain_update(references, measured, progress)
+
+    def gauss_newton(corrected: Any, r_k: np.ndarray) -> np.ndarray:
+        cfg = ilc.settings.ilc
+        e = ilc.start.target - predict(corrected, r_k)
+        steps = []
+        for a, m in enumerate(corrected):
+            J = ilc_mod.dense_jacobian(m, r_k[:, a])
+            if ilc.gains is not None:
+                J = ilc.gains[:, a : a + 1] * J
+            steps.append(ilc_mod.gauss_newton_step(J, e[:, a], cfg.weight_input))
+        return r_k + cfg.step * ilc.q(np.column_stack(steps))
+
+    ilc.update, ilc._gauss_newton = update, gauss_newton
 
 
 def _um(m: ContourMetrics) -> list[float]:
@@ -122,6 +166,11 @@ def _setup(args: argparse.Namespace) -> SimpleNamespace:
     method = "lti" if args.update == "lti" else "ann"
     start = wf.stage2_start(problem, models, optimizer, r0.shape[0])
     ilc = wf.updater(method, problem, models, start, settings, optimizer)
+    if args.secant_gain:
+        if method != "ann" or settings.ilc.update != "gauss_newton" or settings.ilc.target != "time_law":
+            raise SystemExit("ilc_study.py: error: --secant-gain needs --update gauss_newton and [ilc] target time_law")
+        with_secant_gain(ilc, args.secant_gain, args.secant_lambda_um * 1e-6)
+        wf.updater = lambda *a, **k: ilc  # loop: refine's updater, made with the same arguments, is this one
     return SimpleNamespace(machine=machine, models=models, part=part.name, problem=problem, r0=r0, stage2=s2,
                            optimizer=optimizer, settings=settings, method=method, ilc=ilc)  # fmt: skip
 
@@ -253,6 +302,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--aim-band", type=float, help="stage2: [stage2] aim_band_fraction")
     p.add_argument("--smooth", type=float, help="stage2: [stage2] smooth_weight")
     p.add_argument("--max-iter", type=int, help="stage2: [stage2] max_iter (IPOPT)")
+    p.add_argument(
+        "--secant-gain",
+        type=float,
+        default=0.0,
+        metavar="SIGMA",
+        help="gauss_newton: the step through the trials' secant gain, smoothed over SIGMA samples",
+    )
+    p.add_argument("--secant-lambda-um", type=float, default=1.0, help="--secant-gain: its shrinkage to 1, µm")
     p.add_argument("--models", help="the models' folder (default: the shipped models)")
     p.add_argument("--machine", help="a machine preset or file (default: the models' machine)")
     p.add_argument("--compare-machine", metavar="FILE", help="dither: a second machine file, run the same way")

@@ -1,14 +1,16 @@
 """precomp on machines it was not tuned on: learn each zoo machine, then optimize and run parts on it.
 
 Usage: python scripts/zoo.py [--machines xy_heavy_gantry,xy_light_fast,xy_friction_cable] [--minutes 60]
-       [--budget-min 20] [--parts letter_r,letter_y] [--amax 1,3] [--workers N] [-o zoo/] [--results DIR] [--json]
+       [--budget-min 20] [--parts letter_r,letter_y] [--amax 1,3] [--workers N] [--stage1 KEY=VALUE ...]
+       [-o zoo/] [--results DIR] [--json]
 
 For each machine (bundled names or machine files): ``precomp learn`` into ``OUT/<machine>/`` (data, LTI model,
 learn's two networks per axis within the budget; a folder that already holds the models is reused), then every part
 at every a_max optimized with those models and run with the same-time baseline on the machine (seed 0). Prints a
 table like the paper's Table 3 per machine, with the models' errors (ANN std on the a_max 1 part baselines,
 validation split), and, with ``--results DIR``, writes ``DIR/zoo.json`` (rendered by ``scripts/render_results.py``).
-The issue's check: L2 ≥ 70 % and L∞ ≥ 65 % improvement, measured L∞ within the tolerance.
+The issue's check: L2 ≥ 70 % and L∞ ≥ 65 % improvement, measured L∞ within the tolerance. ``--stage1 KEY=VALUE``
+changes a key of optimize.toml's [stage1] for the cells (a study: the package's settings are not changed).
 """
 
 from __future__ import annotations
@@ -41,16 +43,19 @@ def learn_machine(name: str, out: Path, minutes: float, budget_min: float, worke
     return report
 
 
-def optimize_cell(name: str, models: Path, part: str, a_max: float) -> dict:
-    """Optimize ``part`` at ``a_max`` with ``models`` on machine ``name``, run it and its baseline: the JSON report."""
+def optimize_cell(name: str, models: Path, part: str, a_max: float, stage1: dict[str, float] | None = None) -> dict:
+    """Optimize ``part`` at ``a_max`` with ``models`` on machine ``name`` (``stage1``: [stage1] keys changed), run it
+    and its baseline: the JSON report."""
     from precomp.geometry import bundled_geometry, load_part
     from precomp.ident.bundle import ModelBundle
+    from precomp.optimize.settings import default_settings
     from precomp.workflows.job import optimize_job
 
     machine, bundle = ModelBundle.load_with_machine(models, name)
     loaded = load_part(bundled_geometry(part), limits=machine.limits)
+    settings = default_settings().with_stage1(**stage1) if stage1 else None
     t0 = time.perf_counter()
-    job = optimize_job(loaded, machine, a_max=a_max, models=bundle, run=True, seed=0)
+    job = optimize_job(loaded, machine, a_max=a_max, models=bundle, run=True, seed=0, settings=settings)
     report = job.to_json()
     report["wall_s"] = time.perf_counter() - t0
     return report
@@ -93,16 +98,23 @@ def main() -> None:
     ap.add_argument(
         "--workers", type=int, default=None, help="worker processes for collecting and training (default: learn's)"
     )
+    ap.add_argument(
+        "--stage1", action="append", default=[], metavar="KEY=VALUE", help="a [stage1] key changed for the cells"
+    )
     ap.add_argument("-o", "--out", type=Path, default=Path("zoo"), help="where the data and models go")
     ap.add_argument("--results", type=Path, default=None, help="write DIR/zoo.json (docs/results/ format)")
     ap.add_argument("--json", action="store_true", help="print the records as one JSON object")
     args = ap.parse_args()
     amax = [float(a) for a in args.amax.split(",")]
+    try:
+        stage1 = {k: float(v) for k, v in (kv.split("=", 1) for kv in args.stage1)}
+    except ValueError:
+        ap.error("--stage1 takes KEY=NUMBER")
     rows: list[dict] = []
     for name in args.machines.split(","):
         folder = args.out / Path(name).stem
         learned = learn_machine(name, folder, args.minutes, args.budget_min, args.workers)
-        cells = [(p, a, optimize_cell(name, folder, p, a)) for p in args.parts.split(",") for a in amax]
+        cells = [(p, a, optimize_cell(name, folder, p, a, stage1)) for p in args.parts.split(",") for a in amax]
         rows += records(name, learned, cells)
         if not args.json:
             for r in rows[-len(cells) :]:
@@ -111,6 +123,7 @@ def main() -> None:
         f"python scripts/zoo.py --machines {args.machines} --minutes {args.minutes:g} --budget-min "
         f"{args.budget_min:g} --parts {args.parts} --amax {args.amax}"
         + (f" --workers {args.workers}" if args.workers is not None else "")
+        + "".join(f" --stage1 {kv}" for kv in args.stage1)
     )
     result = results(
         "precomp on machines it was not tuned on (the zoo)",
