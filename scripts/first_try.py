@@ -136,6 +136,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     seeds, amax = seeds_from(args.seeds), [float(a) for a in args.amax.split(",")]
     stage2 = stage2_changes(args.stage2)
+    if stage2:  # refused here, in one line, rather than after the first part
+        from precomp.errors import PrecompError
+        from precomp.optimize.settings import default_settings
+
+        try:
+            default_settings().with_stage2(**stage2)
+        except PrecompError as exc:
+            ap.error(str(exc))
     rows = []
     for source in parts_from(args.parts):
         for a in amax:

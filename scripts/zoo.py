@@ -110,6 +110,14 @@ def main() -> None:
         stage1 = {k: float(v) for k, v in (kv.split("=", 1) for kv in args.stage1)}
     except ValueError:
         ap.error("--stage1 takes KEY=NUMBER")
+    if stage1:  # refused here, in one line, rather than after a machine's learning
+        from precomp.errors import PrecompError
+        from precomp.optimize.settings import default_settings
+
+        try:
+            default_settings().with_stage1(**stage1)
+        except PrecompError as exc:
+            ap.error(str(exc))
     rows: list[dict] = []
     for name in args.machines.split(","):
         folder = args.out / Path(name).stem
