@@ -22,7 +22,9 @@ gen1="$data/models_generation_1"
 mkdir -p "$gen1" && cp "$models/lti.json" "$gen1/"
 precomp train "$data" -o "$gen1" --seed "$seed" --threads 1 --workers 2 --members 3
 # generation 2 (docs/identification.md, "Training generations": a third was measured worse); its contours' runs go
-# to $models/generation_1/, which is not shipped
+# to $models/generation_1/, which is not shipped. The shipped generation was made at 286c8cf, before stage 2's start
+# rule; since then this step trains other networks, measured worse (models/README.md): run the script at 286c8cf to
+# rebuild the shipped files.
 precomp train "$data" -o "$models" --seed "$seed" --workers 2 --generations 2 --initial-models "$gen1"
 rm -rf "$models/generation_1"
 precomp validate-models --models "$models" --data "$data"
