@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # the scripts' own hel
 
 import numpy as np  # noqa: E402
 from _provenance import results, write_results  # noqa: E402
+from _settings import setting_changes  # noqa: E402
 
 LINF_GAIN_PCT = 75.0  # issue 20: L∞ improvement at a_max 1 of the first try
 
@@ -53,24 +54,6 @@ def parts_from(text: str) -> list[str]:
             known = ", ".join(bundled_geometries())
             raise SystemExit(f"first_try.py: error: no bundled part {name!r} (bundled: {known})")
         out.append(str(path))
-    return out
-
-
-def stage2_changes(pairs: list[str]) -> dict[str, Any]:
-    """``["start_lead_s=0.1", ...]`` → {"start_lead_s": 0.1, ...}: numbers, true/false, or the text itself."""
-    out: dict[str, Any] = {}
-    for pair in pairs:
-        key, sep, text = pair.partition("=")
-        if not sep or not key:
-            raise SystemExit(f"first_try.py: error: --stage2 takes KEY=VALUE, got {pair!r}")
-        value: Any = {"true": True, "false": False}.get(text.lower(), text)
-        for kind in (int, float):
-            try:
-                value = kind(text)
-                break
-            except ValueError:
-                pass
-        out[key] = value
     return out
 
 
@@ -135,15 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     seeds, amax = seeds_from(args.seeds), [float(a) for a in args.amax.split(",")]
-    stage2 = stage2_changes(args.stage2)
-    if stage2:  # refused here, in one line, rather than after the first part
-        from precomp.errors import PrecompError
-        from precomp.optimize.settings import default_settings
-
-        try:
-            default_settings().with_stage2(**stage2)
-        except PrecompError as exc:
-            ap.error(str(exc))
+    stage2 = setting_changes(ap, "stage2", args.stage2)
     rows = []
     for source in parts_from(args.parts):
         for a in amax:

@@ -83,28 +83,26 @@ def secant_gains(models: Any, refs: list[np.ndarray], outs: list[np.ndarray], si
 
 
 def with_secant_gain(ilc: Any, sigma: float, lam_m: float) -> None:
-    """Patch ``ilc`` (an AnnILC, gauss_newton) so that its step goes through diag(g) J (``--secant-gain``)."""
+    """Patch ``ilc`` (an AnnILC, gauss_newton) so that its step goes through diag(g) J (``--secant-gain``): each
+    update computes g, and the package's Jacobian of axis a's corrected model is scaled by g_a."""
     from precomp.optimize import ilc as ilc_mod
 
-    plain_update = ilc.update
-    ilc.gains = None
+    plain_update, plain_jacobian = ilc.update, ilc_mod.dense_jacobian
+    gains: list[Any] = [None]
 
     def update(references: Any, measured: Any, progress: Any = None) -> Any:
-        ilc.gains = secant_gains(ilc.models, list(references), list(measured), sigma, lam_m)
+        gains[0] = secant_gains(ilc.models, list(references), list(measured), sigma, lam_m)
         return plain_update(references, measured, progress)
 
-    def gauss_newton(corrected: Any, r_k: np.ndarray) -> np.ndarray:
-        cfg = ilc.settings.ilc
-        e = ilc.start.target - predict(corrected, r_k)
-        steps = []
-        for a, m in enumerate(corrected):
-            J = ilc_mod.dense_jacobian(m, r_k[:, a])
-            if ilc.gains is not None:
-                J = ilc.gains[:, a : a + 1] * J
-            steps.append(ilc_mod.gauss_newton_step(J, e[:, a], cfg.weight_input))
-        return r_k + cfg.step * ilc.q(np.column_stack(steps))
+    def jacobian(model: Any, r: np.ndarray) -> np.ndarray:
+        J = plain_jacobian(model, r)
+        base = getattr(model, "model", model)  # a CorrectedModel's own model
+        if gains[0] is None or not any(base is m for m in ilc.models):
+            return J
+        a = next(k for k, m in enumerate(ilc.models) if base is m)
+        return gains[0][:, a : a + 1] * J
 
-    ilc.update, ilc._gauss_newton = update, gauss_newton
+    ilc.update, ilc_mod.dense_jacobian = update, jacobian
 
 
 def _um(m: ContourMetrics) -> list[float]:

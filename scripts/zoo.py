@@ -26,6 +26,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the scripts' own helpers
 
 from _provenance import results, write_results  # noqa: E402
+from _settings import setting_changes  # noqa: E402
 
 ZOO = ("xy_heavy_gantry", "xy_light_fast", "xy_friction_cable")
 
@@ -43,7 +44,7 @@ def learn_machine(name: str, out: Path, minutes: float, budget_min: float, worke
     return report
 
 
-def optimize_cell(name: str, models: Path, part: str, a_max: float, stage1: dict[str, float] | None = None) -> dict:
+def optimize_cell(name: str, models: Path, part: str, a_max: float, stage1: dict | None = None) -> dict:
     """Optimize ``part`` at ``a_max`` with ``models`` on machine ``name`` (``stage1``: [stage1] keys changed), run it
     and its baseline: the JSON report."""
     from precomp.geometry import bundled_geometry, load_part
@@ -106,18 +107,7 @@ def main() -> None:
     ap.add_argument("--json", action="store_true", help="print the records as one JSON object")
     args = ap.parse_args()
     amax = [float(a) for a in args.amax.split(",")]
-    try:
-        stage1 = {k: float(v) for k, v in (kv.split("=", 1) for kv in args.stage1)}
-    except ValueError:
-        ap.error("--stage1 takes KEY=NUMBER")
-    if stage1:  # refused here, in one line, rather than after a machine's learning
-        from precomp.errors import PrecompError
-        from precomp.optimize.settings import default_settings
-
-        try:
-            default_settings().with_stage1(**stage1)
-        except PrecompError as exc:
-            ap.error(str(exc))
+    stage1 = setting_changes(ap, "stage1", args.stage1)  # refused now rather than after a machine's learning
     rows: list[dict] = []
     for name in args.machines.split(","):
         folder = args.out / Path(name).stem
