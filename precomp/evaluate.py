@@ -17,7 +17,7 @@ import numpy as np
 from precomp.errors import LimitViolation, PrecompError
 from precomp.geometry import load_part
 from precomp.logs import read_run
-from precomp.machine.presets import DEFAULT_PRESET, load_preset, preset_limits
+from precomp.machine.presets import DEFAULT_PRESET, check_preset, load_preset, preset_limits
 from precomp.metrics import Closest, ContourMetrics, build_index, closest, norms
 from precomp.trajectory import DEFAULT_RATE_HZ, Trajectory, baseline, check_limits, load
 
@@ -87,21 +87,26 @@ def load_part_checked(part: Part | str | Path, origin_m: tuple[float, float] | N
     return load_part(Path(part), origin_m=origin_m, limits=limits)
 
 
-def load_output(path: str | Path) -> tuple[Trajectory, Trajectory | None]:
-    """The output trajectory of a run file and its reference if it has one.
+def load_output(path: str | Path) -> tuple[Trajectory, Trajectory | None, dict[str, Any] | None]:
+    """The output trajectory of a run file, its reference if it has one and the machine file it records if any.
 
-    An MCAP run log (``.mcap``) gives the measured output and the commanded
-    reference; a trajectory file (CSV ``t_s,x_m,y_m`` or NPZ) is taken to be the
-    output itself.
+    An MCAP run log (``.mcap``) gives the measured output, the commanded
+    reference and the machine's description (``meta["preset"]``); a trajectory
+    file (CSV ``t_s,x_m,y_m`` or NPZ) is taken to be the output itself.
     """
     path = Path(path)
     if not path.is_file():
         raise PrecompError(f"{path}: no such file")
     if path.suffix.lower() == ".mcap":
         run = read_run(path)
-        return _traced(run.output, run.meta), _traced(run.reference, run.meta)
+        preset = run.meta.get("preset")
+        return (
+            _traced(run.output, run.meta),
+            _traced(run.reference, run.meta),
+            preset if isinstance(preset, dict) else None,
+        )
 
-    return load(path), None
+    return load(path), None, None
 
 
 def _traced(traj: Trajectory, meta: dict) -> Trajectory:
@@ -131,19 +136,25 @@ def evaluate_run(
     """Eq. (11) for a run (its output), an output trajectory, or a run/trajectory file, against a part.
 
     ``part`` is a loaded part or an SVG path (then placed at ``origin_m``, m,
-    default centred, and checked against ``limits``, default the default
-    machine's). By default every contour of the part counts (distance to the
-    nearest one); ``contour`` restricts to one. Time is the output's duration.
+    default the workspace's centre, and checked against ``limits``, default the
+    machine the run log records, else the default machine's). By default every
+    contour of the part counts (distance to the nearest one); ``contour``
+    restricts to one. Time is the output's duration.
     """
     reference: Trajectory | None = None
+    recorded: Any = None
     if isinstance(run_or_output, (str, Path)):
-        output, reference = load_output(run_or_output)
+        output, reference, recorded = load_output(run_or_output)
     elif hasattr(run_or_output, "measured"):
         output, reference = run_or_output.output, run_or_output.reference
+        recorded = run_or_output.meta.get("preset")
     else:
         output = run_or_output
     if output.r.shape[1] != 2:
         raise PrecompError(f"evaluate: the output must have 2 axes (x, y), it has {output.r.shape[1]}")
+    if limits is None and isinstance(recorded, dict):
+        check_preset(recorded, "the run log's machine file")
+        limits = preset_limits(recorded)
     loaded = load_part_checked(part, origin_m, limits or default_limits())
     contours = select_contours(loaded, contour)
     index = build_index(contours)

@@ -18,8 +18,8 @@ Conventions (all SI inside):
   clockwise. A reversed contour keeps its first point.
 * Start: every contour starts at its subpath's own first point (the ``M`` of the path data, the
   origin of a ``rect``, ...), not wherever trimesh's graph traversal would start.
-* Placement: the centre of the part's bounding box goes to ``origin_m`` (default (0, 0), the
-  workspace centre).
+* Placement: the centre of the part's bounding box goes to ``origin_m`` (default: the centre of the
+  machine's workspace when its limits are given, else (0, 0)).
 """
 
 from __future__ import annotations
@@ -696,18 +696,22 @@ def _orient(points: np.ndarray, want_ccw: bool) -> np.ndarray:
 
 
 def _place(loops: list[np.ndarray], name: str, origin_m: tuple[float, float] | None, limits: Limits | None) -> list:
-    """Shift the loops so the bounding-box centre is at ``origin_m``; refuse a part outside ``limits``' workspace."""
+    """Shift the loops so the bounding-box centre is at ``origin_m`` (default: the workspace's centre, or (0, 0)
+    without ``limits``); refuse a part outside ``limits``' workspace."""
     pts = np.vstack(loops)
     lo, hi = pts.min(axis=0), pts.max(axis=0)
-    target = np.zeros(2) if origin_m is None else np.asarray(origin_m, dtype=float).reshape(2)
-    shift = target - 0.5 * (lo + hi)
-    if limits is None:
-        return [p + shift for p in loops]
-    if tuple(limits.axes) != ("x", "y"):
+    if limits is not None and tuple(limits.axes) != ("x", "y"):
         raise PrecompError(
             f"{name}: a part is traced by an XY machine; this machine's axes are {', '.join(limits.axes)}"
         )
-    ws = np.asarray(limits.position_m, dtype=float)[:2]
+    ws = None if limits is None else np.asarray(limits.position_m, dtype=float)[:2]
+    if origin_m is not None:
+        target = np.asarray(origin_m, dtype=float).reshape(2)
+    else:
+        target = np.zeros(2) if ws is None else ws.mean(axis=1)
+    shift = target - 0.5 * (lo + hi)
+    if ws is None:
+        return [p + shift for p in loops]
     size, room = hi - lo, ws[:, 1] - ws[:, 0]
     for k, axis in enumerate("xy"):
         if size[k] > room[k]:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import gc
 import os
+import re
 import sys
 
 from precomp import __version__, _threads  # noqa: F401 - _threads first: BLAS threads before numpy loads
@@ -56,6 +57,9 @@ OPTION_FLAGS: dict[str, tuple[str, str]] = {
     "run": ("run", "--run"),
 }
 
+# Options whose value is an X,Y pair, which may start with a minus sign (attach_negative_pairs).
+PAIR_OPTIONS = ("--origin",)
+
 
 class _Parser(argparse.ArgumentParser):
     """argparse with usage errors in the project's one-line style (exit 2)."""
@@ -77,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit status."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(attach_negative_pairs(sys.argv[1:] if argv is None else list(argv)))
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2
@@ -92,6 +96,22 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:
         return 1
     return int(status or 0)
+
+
+def attach_negative_pairs(argv: list[str]) -> list[str]:
+    """``--origin -50,20`` → ``--origin=-50,20``: argparse takes a value that starts with '-' and is not a plain
+    number for an option, so a coordinate pair with a negative first value would be refused."""
+    out: list[str] = []
+    tokens = iter(argv)
+    for token in tokens:
+        out.append(token)
+        if token in PAIR_OPTIONS:
+            value = next(tokens, None)
+            if value is not None and re.match(r"-\.?\d", value):
+                out[-1] = f"{token}={value}"
+            elif value is not None:
+                out.append(value)
+    return out
 
 
 def error_line(exc: PrecompError, args: argparse.Namespace) -> str:

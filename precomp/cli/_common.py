@@ -52,6 +52,17 @@ def add_machine_option(parser: argparse.ArgumentParser, default: str) -> None:
     )
 
 
+def add_origin_option(parser: argparse.ArgumentParser) -> None:
+    """``--origin X,Y``: where the centre of the part's bounding box goes, mm (a negative X may follow it directly:
+    precomp.cli.attach_negative_pairs)."""
+    parser.add_argument(
+        "--origin",
+        type=mm_pair,
+        metavar="X,Y",
+        help="centre of the part's bounding box, mm (default: the centre of the machine's workspace)",
+    )
+
+
 def add_problem_options(parser: argparse.ArgumentParser) -> None:
     """What ``optimize`` and ``refine`` take alike: the part, the output's a_max / v_max, the tolerance, the models
     and their machine (:func:`check_problem_options` checks them)."""

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from precomp.cli import _common as check
-from precomp.cli._common import PLOT_SUFFIXES, mm_pair, print_json, resolve_part
+from precomp.cli._common import PLOT_SUFFIXES, print_json, resolve_part
 from precomp.errors import PrecompError
 from precomp.geometry import load_part
 from precomp.ident.bundle import ModelBundle
@@ -48,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--run", action="store_true", help="run the result and the same-time baseline on the machine")
     p.add_argument("--seed", type=int, default=0, help="seed of the machine's runs (default 0)")
-    p.add_argument("--origin", type=mm_pair, metavar="X,Y", help="centre of the part's bounding box, mm (default 0,0)")
+    check.add_origin_option(p)
     p.add_argument("--contour", type=int, action="append", metavar="K", help="optimize only contour K (repeatable)")
     p.add_argument("--json", action="store_true", help="print one JSON object with the results")
     p.add_argument("--plot", metavar="FILE.png", help="draw the paper's Fig. 8 and Fig. 10 for the result")

@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from precomp.cli import _common as check
-from precomp.cli._common import PLOT_SUFFIXES, mm_pair, print_json, resolve_part
+from precomp.cli._common import PLOT_SUFFIXES, print_json, resolve_part
 from precomp.evaluate import baseline_for_part, evaluate_run
 from precomp.machine.presets import DEFAULT_PRESET, load_preset, preset_limits, preset_rate_hz
 from precomp.trajectory import save
@@ -29,12 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", required=True, metavar="REF.csv|.npz", help="where to write the reference")
     p.add_argument("--rate-hz", type=float, default=None, help="sample rate in Hz (default: the machine's, 400)")
     check.add_machine_option(p, DEFAULT_PRESET)
-    p.add_argument(
-        "--origin",
-        type=mm_pair,
-        metavar="X,Y",
-        help="put the centre of the part's bounding box here, in mm (default 0,0)",
-    )
+    check.add_origin_option(p)
     p.add_argument(
         "--contour",
         type=int,
@@ -61,12 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--plot", metavar="FILE.png", help="draw the part, the trajectories and deviation vs progress (.png|.pdf|.svg)"
     )
     e.add_argument("--tol-um", type=float, metavar="UM", help="tolerance to mark on the plot, in µm")
-    e.add_argument(
-        "--origin",
-        type=mm_pair,
-        metavar="X,Y",
-        help="the centre of the part's bounding box, in mm, as given to baseline (default 0,0)",
-    )
+    check.add_origin_option(e)
+    check.add_machine_option(e, f"the machine the run log records, else {DEFAULT_PRESET}")
     e.add_argument(
         "--contour",
         type=int,
@@ -102,7 +93,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     check.positive(args.tol_um, "--tol-um", "µm")
     check.at_least(args.contour, 0, "--contour")
     check.output_file(args.plot, "--plot", PLOT_SUFFIXES, inputs=[args.run, args.geometry])
-    ev = evaluate_run(args.run, resolve_part(args.geometry), contour=args.contour, origin_m=args.origin)
+    limits = preset_limits(load_preset(args.machine)) if args.machine else None
+    ev = evaluate_run(args.run, resolve_part(args.geometry), contour=args.contour, origin_m=args.origin, limits=limits)
     if args.plot:
         from precomp.plots import plot_evaluation
 

@@ -38,6 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", choices=METHODS, default="ann", help="ann: model-based ILC (default); lti: lifted ILC")
     p.add_argument("--seed", type=int, default=0, help="seed of the baseline and trial 1; trial k: seed + k - 1")
     p.add_argument("--contour", type=int, default=0, metavar="K", help="which contour, 0-based (default 0)")
+    check.add_origin_option(p)
     p.add_argument("-o", "--output", metavar="FINAL.csv|.npz", help="where to write the final reference")
     p.add_argument("--json", action="store_true", help="print one JSON object with the results")
     p.add_argument("--plot", metavar="FILE.png", help="draw the error against the trial, with the floor")
@@ -54,7 +55,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
     machine, models = ModelBundle.load_with_machine(args.models, args.machine)
     if args.state is None and not machine.can_run:
         raise PrecompError(f"--machine: {machine.name} is an external machine; use --state DIR (and --trial-log)")
-    part = load_part(source, limits=machine.limits)
+    part = load_part(source, origin_m=args.origin, limits=machine.limits)
     if args.contour >= len(part.contours):
         raise PrecompError(f"--contour: {part.name} has {len(part.contours)} contour(s), no contour {args.contour}")
     tol_m = None if args.tol_um is None else args.tol_um * 1e-6

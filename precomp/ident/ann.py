@@ -845,8 +845,17 @@ class AxisModel:
         best_val = math.inf
         since_best = 0
         self.history_ = []
-        bar = tqdm(range(epochs), desc="train", unit="epoch", file=sys.stderr, disable=not self.progress)
-        for epoch in bar:
+        # under a time budget the bar counts its seconds (the epoch limit is then only a ceiling), else epochs
+        budget_s = int(math.ceil(self.max_time_s)) if self.max_time_s > 0 else 0
+        bar = tqdm(
+            total=budget_s or epochs,
+            desc="train",
+            unit="s" if budget_s else "epoch",
+            bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} s [{elapsed}<{remaining}{postfix}]" if budget_s else None,
+            file=sys.stderr,
+            disable=not self.progress,
+        )
+        for epoch in range(epochs):
             net.train()
             if draw_weights is None:
                 perm = torch.randperm(n, generator=gen).to(device)
@@ -865,7 +874,8 @@ class AxisModel:
             train_um = math.sqrt(float(acc) / steps_per_epoch) * out_scale_um
             val_um = math.sqrt(self._mse(net, v_view, v_starts, v_target)) * out_scale_um
             self.history_.append({"epoch": epoch, "train_rms_um": train_um, "val_rms_um": val_um})
-            bar.set_postfix(train_um=f"{train_um:.2f}", val_um=f"{val_um:.2f}")
+            bar.set_postfix(epoch=epoch + 1, train_um=f"{train_um:.2f}", val_um=f"{val_um:.2f}")
+            bar.update(min(budget_s, int(time.perf_counter() - t0)) - bar.n if budget_s else 1)
             if val_um < best_val:
                 best_val, since_best = val_um, 0
                 best_state = copy.deepcopy(net.state_dict())

@@ -14,6 +14,7 @@ import contextlib
 import dataclasses
 import hashlib
 import json
+import math
 import sys
 from concurrent.futures import FIRST_COMPLETED, wait
 from pathlib import Path
@@ -179,11 +180,11 @@ def collect(
     todo = [e for e in plan if not (out / e["file"]).is_file()]
     total_s = sum(e["duration_s"] for e in plan)
     done_s = total_s - sum(e["duration_s"] for e in todo)
-    with _progress_bar(total_s, done_s, progress) as bar:
+    with _MotionBar(total_s, done_s, progress) as bar:
         if workers <= 1:
             for entry in todo:
                 run_entry(m, entry, str(out), cfg)
-                bar.update(entry["duration_s"])
+                bar.advance(entry["duration_s"])
         else:
             _run_parallel(spec, todo, out, cfg, workers, bar)
     manifest["complete"] = True
@@ -204,7 +205,7 @@ def _run_parallel(
                     for fut in finished:
                         entry = pending.pop(fut)
                         fut.result()  # re-raises a worker's error
-                        bar.update(entry["duration_s"])
+                        bar.advance(entry["duration_s"])
             except BaseException:
                 for fut in pending:
                     fut.cancel()
@@ -244,15 +245,31 @@ def _write_manifest(out: Path, manifest: dict[str, Any]) -> None:
         fh.write("\n")
 
 
-def _progress_bar(total_s: float, done_s: float, enabled: bool) -> Any:
-    from tqdm import tqdm
+class _MotionBar:
+    """A tqdm bar over the plan's seconds of motion, shown in whole seconds (the runs' durations are not)."""
 
-    return tqdm(
-        total=round(total_s, 3),
-        initial=round(done_s, 3),
-        unit="s",
-        desc="collect (s of motion)",
-        file=sys.stderr,
-        disable=not enabled,
-        dynamic_ncols=True,
-    )
+    def __init__(self, total_s: float, done_s: float, enabled: bool) -> None:
+        from tqdm import tqdm
+
+        self._total = math.ceil(total_s - 1e-9)
+        self._done_s = done_s
+        self._bar = tqdm(
+            total=self._total,
+            initial=min(self._total, round(done_s)),
+            unit="s",
+            desc="collect (s of motion)",
+            file=sys.stderr,
+            disable=not enabled,
+            dynamic_ncols=True,
+        )
+
+    def advance(self, seconds: float) -> None:
+        """Count ``seconds`` more of motion logged."""
+        self._done_s += seconds
+        self._bar.update(min(self._total, round(self._done_s)) - self._bar.n)
+
+    def __enter__(self) -> _MotionBar:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._bar.close()

@@ -401,7 +401,10 @@ def next_reference(
     sf = StateFolder(Path(folder))
     state = sf.read()
     if state["part_hash"] != part_hash(problem.contour):
-        raise PrecompError(f"{sf.path}: this refinement is of {state['part']} ({state['contour']}), not of this part")
+        raise PrecompError(
+            f"{sf.path}: this refinement is of {state['part']} ({state['contour']}), not of this part (or not "
+            "placed at the same --origin)"
+        )
     if state["machine_hash"] != machine.preset_hash:
         raise PrecompError(f"{sf.path}: this refinement is for machine {state['machine']}, not {machine.name}")
     k = int(state["pending"])

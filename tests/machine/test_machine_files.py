@@ -195,3 +195,45 @@ def test_sweep_refuses_another_machines_models_before_any_cell(tmp_path: Path, c
 def test_a_part_on_a_one_axis_machine_is_one_line(tmp_path: Path, capsys) -> None:
     argv = ["baseline", "letter_r.svg", "--time", "1", "-o", tmp_path / "b.csv", "--machine", "ball_screw_feed_drive"]
     assert "an XY machine" in one_error_line(capsys, argv) and not (tmp_path / "b.csv").exists()
+
+
+def _off_centre_machine(tmp_path: Path) -> Path:
+    """The default machine file with its workspace moved to x 0..300 mm, y 0..200 mm (a workspace like many
+    real stages', which does not hold the origin)."""
+    text = (Path(__file__).resolve().parents[2] / "precomp/machine/presets/xy_linear_motor.toml").read_text("utf-8")
+    text = text.replace('name = "xy_linear_motor"', 'name = "xy_off_centre"')
+    text = text.replace("workspace_m = [[-0.19, 0.19], [-0.19, 0.19]]", "workspace_m = [[0.0, 0.3], [0.0, 0.2]]")
+    text = text.replace("track_end_m = [[-0.21, 0.21], [-0.21, 0.21]]", "track_end_m = [[-0.02, 0.32], [-0.02, 0.22]]")
+    assert "xy_off_centre" in text and "[[0.0, 0.3], [0.0, 0.2]]" in text
+    path = tmp_path / "xy_off_centre.toml"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def test_a_part_goes_to_the_workspace_centre_and_its_run_is_measured_there(tmp_path: Path, capsys) -> None:
+    machine = _off_centre_machine(tmp_path)
+    ref, run = tmp_path / "b.csv", tmp_path / "b.mcap"
+    assert main(["baseline", "letter_r.svg", "--time", "2", "-o", str(ref), "--machine", str(machine)]) == 0
+    xy = np.loadtxt(ref, delimiter=",", skiprows=1)[:, 1:3]
+    centre = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
+    assert np.allclose(centre, [0.15, 0.10], atol=2e-3)  # the letter's box centre, not the start point's
+    assert main(["run", str(ref), "-o", str(run), "--machine", str(machine)]) == 0
+    capsys.readouterr()
+    # evaluate places the part on the machine the log records: the same place as the baseline
+    assert main(["evaluate", str(run), "--geometry", "letter_r.svg", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["linf_um"] < 200.0
+    # placed on the default machine's centre instead, the run is ~180 mm away
+    assert main(["evaluate", str(run), "--geometry", "letter_r.svg", "--json", "--machine", "xy_linear_motor"]) == 0
+    assert json.loads(capsys.readouterr().out)["l2_um"] > 1e5
+
+
+def test_a_negative_origin_is_taken_as_the_pair_it_is(tmp_path: Path, capsys) -> None:
+    ref = tmp_path / "b.csv"
+    assert main(["baseline", "letter_r.svg", "--time", "2", "-o", str(ref), "--origin", "-50,20"]) == 0
+    xy = np.loadtxt(ref, delimiter=",", skiprows=1)[:, 1:3]
+    assert np.allclose(0.5 * (xy.min(axis=0) + xy.max(axis=0)), [-0.05, 0.02], atol=2e-3)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:
+        main(["baseline", "letter_r.svg", "--time", "2", "-o", str(ref), "--origin", "-50"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_.value.code == 2 and len(err) == 1 and "--origin" in err[0] and "X,Y" in err[0], err

@@ -312,3 +312,16 @@ def test_cli_collect_and_learn_take_excitation_settings(tmp_path: Path, capsys: 
     assert not (tmp_path / "other").exists() and not (tmp_path / "m").exists()
     assert main([*argv, "--minutes", "0.2"]) == 2  # resuming with the package's settings: another recipe
     assert "excit" in capsys.readouterr().err
+
+
+def test_the_collect_bar_counts_whole_seconds_up_to_its_total(capsys) -> None:
+    from precomp.workflows.collect import _MotionBar
+
+    durations = [12.3, 40.25, 0.333, 7.117]  # 60.0 s, each a fraction of a second off the whole
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # tqdm warns when a bar passes its total ("clamping frac")
+        with _MotionBar(sum(durations), 0.0, enabled=True) as bar:
+            for d in durations:
+                bar.advance(d)
+            assert bar._bar.total == 60 and bar._bar.n == 60
+    assert "60/60" in capsys.readouterr().err
