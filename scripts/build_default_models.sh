@@ -27,4 +27,5 @@ precomp train "$data" -o "$gen1" --seed "$seed" --threads 1 --workers 2 --member
 # rebuild the shipped files.
 precomp train "$data" -o "$models" --seed "$seed" --workers 2 --generations 2 --initial-models "$gen1"
 rm -rf "$models/generation_1"
-precomp validate-models --models "$models" --data "$data"
+# the report beside the models (models/validation.json), whose part errors optimize prints
+precomp validate-models --models "$models" --data "$data" --save

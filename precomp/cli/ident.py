@@ -13,7 +13,7 @@ from precomp.errors import PrecompError
 from precomp.ident.bundle import ModelBundle
 from precomp.ident.io import default_models_dir, expand_data_paths, machine_info, machine_of_runs, model_metadata
 from precomp.ident.lti import SubspaceIdentifier
-from precomp.ident.validate import validate_models
+from precomp.ident.validate import save_report, validate_models
 from precomp.logs import read_run
 from precomp.machine import load_machine
 from precomp.workflows.generations import train
@@ -213,6 +213,12 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--data", type=Path, nargs="+", default=None, help="the runs the models were trained on")
     check.add_machine_option(v, "the one the models were made for")
     v.add_argument("--json", action="store_true", help="print one JSON object")
+    v.add_argument(
+        "--save",
+        action="store_true",
+        help="also write the report beside the models (DIR/validation.json; learn does so itself): optimize then "
+        "prints the models' error on the part baselines next to its prediction",
+    )
     v.add_argument("--no-progress", action="store_true", help="no progress bars")
     v.set_defaults(func=cmd_validate_models)
 
@@ -282,6 +288,8 @@ def cmd_validate_models(args: argparse.Namespace) -> int:
     folder = args.models or default_models_dir()
     machine, _ = ModelBundle.load_with_machine(folder, args.machine, require_lti=False)
     report = validate_models(folder, machine=machine, data=args.data, progress=not args.no_progress)
+    if args.save:
+        save_report(folder, report)
     if args.json:
         print_json(report)
         return 0
@@ -318,7 +326,7 @@ def _register_learn(sub: argparse._SubParsersAction) -> None:
             "from an external machine's logs with `precomp import --plan`), identify the LTI model, train one ANN "
             "per axis within --budget-min minutes of wall-clock time, and print the models' prediction errors on "
             "the validation split and on the test parts' baselines (as validate-models). Writes lti.json, "
-            "ann_<axis>.pt and metadata.json into -o."
+            "ann_<axis>.pt, metadata.json and the report (validation.json) into -o."
         ),
     )
     p.add_argument("-o", "--output", type=Path, required=True, metavar="DIR", help="model folder to write")

@@ -8,12 +8,14 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from precomp.cli import _common as check
 from precomp.cli._common import PLOT_SUFFIXES, print_json, resolve_part
 from precomp.errors import PrecompError
 from precomp.geometry import load_part
 from precomp.ident.bundle import ModelBundle
+from precomp.ident.validate import baseline_errors_um, saved_report
 from precomp.job import ORDERS
 from precomp.workflows.job import JobResult, optimize_job, write_job
 
@@ -106,10 +108,12 @@ def cmd_optimize(args: argparse.Namespace) -> int:
 
         plot_optimization(result.optimized, part, args.plot, tol_um=result.tol_m * 1e6)
     timing = clock.report(result)
+    errors = _model_errors(models.folder, args.amax)
     if args.json:
-        print_json({**result.to_json(), "timing_s": timing})
+        print_json({**result.to_json(), "models_error": errors, "timing_s": timing})
     else:
         _print_table(result, written)
+        _print_model_errors(errors, models.folder)
         if args.verbose:
             print("time: " + ", ".join(f"{k[:-2]} {v:.2f} s" for k, v in timing.items() if k.endswith("_s")))
     if not result.success:
@@ -207,6 +211,28 @@ def _print_table(result: JobResult, written: list) -> None:
     print(f"solve: stage 1 {solve['stage1']:.1f} s, stage 2 {solve['stage2']:.1f} s")
     for path in written:
         print(f"wrote {path}")
+
+
+def _model_errors(folder: Path, a_max_m_s2: float) -> dict[str, Any] | None:
+    """The ANN's error on the part baselines nearest this a_max, from the report saved beside the models."""
+    report = saved_report(folder)
+    found = None if report is None else baseline_errors_um(report, a_max_m_s2)
+    if found is None:
+        return None
+    a, stds = found
+    return {"a_max_m_s2": a, "ann_std_um": {axis: round(v, 3) for axis, v in stds.items()}}
+
+
+def _print_model_errors(errors: dict[str, Any] | None, folder: Path) -> None:
+    """One line: how far the models erred on the part baselines (what the prediction above cannot show)."""
+    if errors is None:
+        print(f"models: no error report beside them (precomp validate-models --models {folder} --save)")
+        return
+    stds = ", ".join(f"{axis} {v:.1f}" for axis, v in errors["ann_std_um"].items())
+    print(
+        f"models: ANN error on the part baselines at a_max {errors['a_max_m_s2']:g} m/s² {stds} µm std "
+        "(validation.json), an error the predicted figures above do not include"
+    )
 
 
 def _print_job(result: JobResult) -> None:

@@ -8,6 +8,8 @@ prediction minus measurement, reported as mean and standard deviation in µm per
 from __future__ import annotations
 
 import functools
+import hashlib
+import json
 import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -17,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from precomp import _config
+from precomp._files import atomic_write
 from precomp.errors import PrecompError
 from precomp.geometry import bundled_geometry, load_part
 from precomp.ident.ann import read_runs
@@ -26,6 +29,8 @@ from precomp.machine import setpoints
 from precomp.trajectory import baseline
 
 CONFIG_PATH = Path(__file__).with_name("validate.toml")
+# The report validate-models (and learn) leave beside the models they measured; optimize prints its part errors.
+REPORT_FILE = "validation.json"
 
 
 @dataclass(frozen=True)
@@ -186,3 +191,56 @@ def validate_models(
         "parts": geo["parts"],
         "machine": {"machine": machine.name, "preset_hash": machine.preset_hash},
     }
+
+
+def models_fingerprint(folder: str | Path) -> str:
+    """A hash of a model folder's ``metadata.json`` (which records every network's checksum) and ``lti.json``:
+    a saved report belongs to the models whose fingerprint it records."""
+    digest = hashlib.sha256()
+    for name in ("metadata.json", "lti.json"):
+        path = Path(folder) / name
+        digest.update(path.read_bytes() if path.is_file() else b"")
+    return digest.hexdigest()[:16]
+
+
+def save_report(folder: str | Path, report: dict[str, Any]) -> Path:
+    """Write ``report`` (:func:`validate_models`'s) as ``folder/validation.json`` with the models' fingerprint."""
+    path = Path(folder) / REPORT_FILE
+    with atomic_write(path, "w") as fh:
+        json.dump({"models_fingerprint": models_fingerprint(folder), "report": report}, fh, indent=1)
+        fh.write("\n")
+    return path
+
+
+def saved_report(folder: str | Path) -> dict[str, Any] | None:
+    """The report saved beside the models in ``folder``, or None where there is none, it cannot be read, or it was
+    made for other models (retrained since: its fingerprint differs)."""
+    path = Path(folder) / REPORT_FILE
+    try:
+        saved = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(saved, dict) or saved.get("models_fingerprint") != models_fingerprint(folder):
+        return None
+    report = saved.get("report")
+    return report if isinstance(report, dict) else None
+
+
+def baseline_errors_um(report: dict[str, Any], a_max_m_s2: float) -> tuple[float, dict[str, float]] | None:
+    """From a saved report: the a_max (m/s²) of its part baselines nearest ``a_max_m_s2`` and the ANN's error std
+    there per axis (µm); None where the report has no part baselines (an external machine's models)."""
+    cells = report.get("geometries_by_amax")
+    if not isinstance(cells, dict):
+        return None
+    found = []
+    for key, cell in cells.items():
+        try:
+            a = float(key)
+            stds = {axis: float(v["std_um"]) for axis, v in cell["ann"].items()}
+        except (TypeError, ValueError, KeyError, AttributeError):
+            continue
+        found.append((abs(np.log(a / a_max_m_s2)) if a > 0 else np.inf, a, stds))
+    if not found:
+        return None
+    _, a, stds = min(found, key=lambda f: f[0])
+    return a, stds

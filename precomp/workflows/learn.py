@@ -5,8 +5,8 @@ the folder of runs given, e.g. imported from an external machine's logs with ``p
 the closed loop's LTI model (``lti.json``), trains ``members`` ANNs per axis within ``budget_s`` of wall-clock time
 (``ann_<axis>.pt``, ensemble members ``ann_<axis>_<k>.pt``, ``metadata.json``) and validates the models as
 ``precomp validate-models`` does: prediction errors on the ANN's validation split and, on machines precomp can
-run, on the test parts' baselines. Every file is written under a temporary name and renamed; a data set already in
-the data folder is resumed.
+run, on the test parts' baselines (the report, also written as ``validation.json``). Every file is written under a
+temporary name and renamed; a data set already in the data folder is resumed.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from precomp.ident.ann import AxisModel, read_runs, save_members, save_models, t
 from precomp.ident.bundle import ModelBundle
 from precomp.ident.io import expand_data_paths, machine_of_runs, model_metadata, read_metadata
 from precomp.ident.lti import SubspaceIdentifier
-from precomp.ident.validate import geometry_baselines, validation_split
+from precomp.ident.validate import geometry_baselines, save_report, validation_split
 from precomp.machine import Machine
 from precomp.workflows.collect import MANIFEST, collect
 
@@ -102,6 +102,7 @@ def learn(
     t3 = time.perf_counter()
     say("validating the models")
     report = _validate(out, machine, paths, bars)
+    save_report(out, {**report, "machine": {"machine": machine.name, "preset_hash": machine.preset_hash}})
     timing["validate_s"] = time.perf_counter() - t3
     return {
         "models": str(out),

@@ -507,6 +507,37 @@ def test_validate_models_reports_table_2a(tmp_path):
     assert report["geometries"] == report["geometries_by_amax"]["1"]
 
 
+def test_the_shipped_models_carry_their_own_error_report():
+    from precomp.ident.io import default_models_dir
+    from precomp.ident.validate import baseline_errors_um, saved_report
+
+    report = saved_report(default_models_dir())
+    assert report is not None, "models/validation.json is missing or stale: precomp validate-models --save"
+    a, stds = baseline_errors_um(report, 1.0)
+    assert a == 1.0 and set(stds) == {"x", "y"} and all(0 < v < 20 for v in stds.values())
+
+
+def test_a_saved_report_is_read_for_its_own_models_only(tmp_path):
+    from precomp.ident.validate import REPORT_FILE, baseline_errors_um, save_report, saved_report
+
+    machine_meta = _machine_meta(load_preset("xy_linear_motor"))
+    runs = [_run(400, seed, meta=machine_meta) for seed in range(3)]
+    ann.save_models(ann.train_models(runs, progress=False, epochs=1, seed=0, **NET), tmp_path, [])
+    cell = {"ann": {"x": {"mean_um": 0.1, "std_um": 3.5}, "y": {"mean_um": 0.0, "std_um": 4.5}}}
+    report = {"geometries_by_amax": {"1": cell, "3": {"ann": {"x": {"std_um": 7.0}, "y": {"std_um": 9.0}}}}}
+    assert saved_report(tmp_path) is None  # none written yet
+    save_report(tmp_path, report)
+    assert saved_report(tmp_path) == report
+    assert baseline_errors_um(report, 1.2) == (1.0, {"x": 3.5, "y": 4.5})
+    assert baseline_errors_um(report, 2.0) == (3.0, {"x": 7.0, "y": 9.0})  # nearest by ratio: 3/2 < 2/1
+    assert baseline_errors_um({"validation": {}}, 1.0) is None
+    # the models trained again (another metadata.json): the report is theirs no longer
+    ann.save_models(ann.train_models(runs, progress=False, epochs=1, seed=1, **NET), tmp_path, [])
+    assert (tmp_path / REPORT_FILE).is_file() and saved_report(tmp_path) is None
+    (tmp_path / REPORT_FILE).write_text("{not json", encoding="utf-8")
+    assert saved_report(tmp_path) is None
+
+
 def test_training_series_are_the_limited_setpoints_where_the_limiter_acted():
     from precomp.machine import load_machine
 
