@@ -101,11 +101,18 @@ def _get_machine(spec: str | Machine) -> Machine:
 
 
 def check_excitable(machine: Machine) -> None:
-    """Refuse a machine the excitation cannot move: it draws XY motions (two axes)."""
+    """Refuse a machine the excitation cannot move: it draws XY motions (two axes) at 400 Hz, the models' rate."""
     if len(machine.axes) != 2:
         raise PrecompError(
             f"{machine.name} has axes {', '.join(machine.axes)}: the identification excitation is made for two-axis "
             "(XY) machines",
+            option="machine",
+        )
+    rate = machine.rate_hz
+    if abs(rate - DEFAULT_RATE_HZ) > 1e-9 * DEFAULT_RATE_HZ:
+        raise PrecompError(
+            f"{machine.name} takes references at {rate:g} Hz; the excitation (and the models identified from it) "
+            f"is made at {DEFAULT_RATE_HZ:g} Hz",
             option="machine",
         )
 

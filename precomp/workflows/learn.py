@@ -26,7 +26,7 @@ from precomp.ident.io import expand_data_paths, machine_of_runs, model_metadata,
 from precomp.ident.lti import SubspaceIdentifier
 from precomp.ident.validate import geometry_baselines, save_report, validation_split
 from precomp.machine import Machine
-from precomp.workflows.collect import MANIFEST, collect
+from precomp.workflows.collect import MANIFEST, check_excitable, collect
 
 #: epochs ``learn`` allows: so many that the wall-clock budget ends the training (ann.toml's 12 epochs of 5 h of
 #: data took 21 min per axis for the shipped models; an hour of data gets more epochs in the same time)
@@ -65,6 +65,7 @@ def learn(
         raise PrecompError(f"learn: need at least one network per axis, got {members}", option="members")
     if not budget_s > 0:
         raise PrecompError(f"learn: the training budget must be positive, got {budget_s} s", option="budget_min")
+    check_excitable(machine)  # an XY machine at the models' rate: before minutes of collecting and training
     identifier = SubspaceIdentifier(order=order, progress=False)
     identifier.validate()  # before the data are collected
     if workers is None:

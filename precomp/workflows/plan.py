@@ -30,7 +30,7 @@ from precomp._files import atomic_write
 from precomp.errors import PrecompError
 from precomp.excite import ExciteSettings, load_config
 from precomp.machine.presets import preset_hash
-from precomp.trajectory import DEFAULT_RATE_HZ, MAX_CSV_BYTES, Trajectory, read_csv_columns, uniform_rate
+from precomp.trajectory import MAX_CSV_BYTES, Trajectory, read_csv_columns, uniform_rate
 from precomp.workflows.collect import check_excitable, make_plan, make_reference, recipe_hash
 
 if TYPE_CHECKING:
@@ -159,14 +159,8 @@ def write_plan(
     each entry. Returns the plan; refuses a folder that holds another plan or other files.
     """
     cfg = config if config is not None else load_config()
-    check_excitable(machine)
+    check_excitable(machine)  # two axes, the excitation's rate
     rate = machine.rate_hz
-    if abs(rate - DEFAULT_RATE_HZ) > 1e-9 * DEFAULT_RATE_HZ:
-        raise PrecompError(
-            f"{machine.name} takes references at {rate:g} Hz; the excitation (and the models identified from it) "
-            f"is made at {DEFAULT_RATE_HZ:g} Hz",
-            option="machine",
-        )
     out = Path(out_dir)
     plan = make_plan(minutes, seed, cfg)
     references = [make_reference(entry, machine, cfg) for entry in plan]

@@ -328,3 +328,16 @@ def test_excite_on_an_external_machine_and_the_machines_it_refuses(
     refused(capsys, [*argv, str(tmp_path / "e")], tmp_path / "e", "--machine", "1000 Hz", "400 Hz")
     argv[2] = "ball_screw_feed_drive"
     refused(capsys, [*argv, str(tmp_path / "e")], tmp_path / "e", "--machine", "two-axis")
+
+
+def test_collect_and_learn_refuse_a_simulated_machine_at_another_rate_before_any_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # learn used to collect and train at 400 Hz and only then refuse the models for a 1 kHz machine
+    text = (Path(__file__).resolve().parents[2] / "precomp/machine/presets/xy_linear_motor.toml").read_text("utf-8")
+    fast = tmp_path / "fast.toml"
+    fast.write_text(text.replace('name = "xy_linear_motor"', 'name = "xy_1khz"\nrate_hz = 1000.0', 1), "utf-8")
+    collect = ["collect", "--machine", str(fast), "--minutes", "0.1", "--no-progress", "-o", str(tmp_path / "c")]
+    refused(capsys, collect, tmp_path / "c", "--machine", "1000 Hz", "400 Hz")
+    learn = ["learn", "--machine", str(fast), "--minutes", "0.1", "--budget-min", "0.1", "--no-progress"]
+    refused(capsys, [*learn, "-o", str(tmp_path / "m")], tmp_path / "m", "--machine", "1000 Hz", "400 Hz")
