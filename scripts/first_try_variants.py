@@ -23,6 +23,11 @@ there the models predict 3-5 µm and the machine gives 14-24 µm on every seed. 
   with an effect the machine's friction denies (a 1 µm change of x where x stands still moves the output 0.2 µm where
   the networks predict 0.6, docs/optimization.md).
 
+* ``push-cap``: where an axis starts (the ``[stage2] start_lead_s`` before the target starts it from rest and
+  ``--after-s`` after), the reference may lead stage 1's r⁰ in the coming direction by at most ``--cap-um``.
+* ``rest-hold``: where the target holds an axis at rest (slower than ``[stage2] start_rest_m_s``, beyond
+  ``start_lead_s`` of its moves), the reference stays within ``--cap-um`` of stage 1's r⁰.
+
 Each part is measured as ``scripts/first_try.py`` measures it (one optimization per a_max, the program and its
 same-time baseline job run with every seed); ``first_try.py`` with the same arguments measures the package's own
 stage 2. The variant is patched into ``precomp.optimize`` for this process only; the package has no such setting
@@ -48,7 +53,7 @@ from first_try import measure, parts_from, seeds_from  # noqa: E402
 
 from precomp.optimize.ilc import path_speed  # noqa: E402
 
-VARIANTS = ("band-slow", "smooth-slow", "lowpass", "no-reversal")
+VARIANTS = ("band-slow", "smooth-slow", "lowpass", "no-reversal", "push-cap", "rest-hold")
 
 
 def slowness(target: np.ndarray, rate_hz: float, speed_m_s: float) -> np.ndarray:
@@ -145,6 +150,65 @@ def no_reversal(min_speed_m_s: float, max_speed_m_s: float) -> None:
     stage2._WindowNLP._input_rows = input_rows
 
 
+def starting(target_1d: np.ndarray, rate_hz: float, cfg: Any, after_s: float) -> np.ndarray:
+    """Per sample: the sign of the coming move where an axis waits to start (stage 2's start rule's window) or
+    started less than ``after_s`` ago, else 0."""
+    from precomp.optimize.stage2 import start_directions
+
+    step_sign = start_directions(target_1d, rate_hz, cfg.start_rest_m_s, cfg.start_lead_s)
+    sign = np.r_[0.0, step_sign]  # step k -> the sample it leads to
+    step = np.diff(np.asarray(target_1d, dtype=float))
+    after = int(round(after_s * rate_hz))
+    for k in np.flatnonzero((step_sign[:-1] != 0) & (step_sign[1:] == 0)) + 1:  # the step that starts the axis
+        seg = slice(k + 1, min(k + 1 + after, sign.size))
+        sign[seg] = np.where(sign[seg] == 0, np.sign(step[k]), sign[seg])
+    return sign
+
+
+def resting(target_1d: np.ndarray, rate_hz: float, cfg: Any) -> np.ndarray:
+    """Per sample: whether the target holds the axis at rest, beyond ``start_lead_s`` of its moves."""
+    x = np.asarray(target_1d, dtype=float)
+    fast = np.abs(np.diff(x)) * rate_hz > cfg.start_rest_m_s
+    moving = np.r_[False, fast] | np.r_[fast, False]
+    m = int(round(cfg.start_lead_s * rate_hz))
+    return ~(np.convolve(moving.astype(float), np.ones(2 * m + 1), mode="same") > 0)
+
+
+def bounds_about_r0(kind: str, cap_um: float, after_s: float) -> None:
+    """Stage 2's r within ``cap_um`` of stage 1's r⁰ where ``kind`` (push-cap, rest-hold) says, in this process."""
+    import precomp.optimize.beside as beside
+    import precomp.optimize.stage2 as stage2
+
+    cap = cap_um * 1e-6
+    package_problem_of, package_bounds = stage2.problem_of, stage2._WindowNLP._variable_bounds
+
+    def problem_of(problem: Any, models: Any, start: Any, cfg: Any) -> Any:
+        pb = package_problem_of(problem, models, start, cfg)
+        lo, hi = np.full(start.r0.shape, -np.inf), np.full(start.r0.shape, np.inf)
+        for a in (0, 1):
+            if kind == "push-cap":
+                sign = starting(start.target[:, a], problem.rate_hz, cfg, after_s)
+                hi[sign > 0, a] = start.r0[sign > 0, a] + cap
+                lo[sign < 0, a] = start.r0[sign < 0, a] - cap
+            else:
+                held = resting(start.target[:, a], problem.rate_hz, cfg)
+                lo[held, a], hi[held, a] = start.r0[held, a] - cap, start.r0[held, a] + cap
+        pb.r_lo, pb.r_hi = lo, hi  # read by the window's bounds below
+        return pb
+
+    def variable_bounds(self: Any) -> None:
+        package_bounds(self)
+        for a in range(2):
+            sl = slice(self.i_dr + a * self.L, self.i_dr + (a + 1) * self.L)
+            base = self.wm.base_r[:, a]
+            self.lbx[sl] = np.maximum(self.lbx[sl], (self.pb.r_lo[self.s : self.e, a] - base) * stage2.UM)
+            self.ubx[sl] = np.minimum(self.ubx[sl], (self.pb.r_hi[self.s : self.e, a] - base) * stage2.UM)
+
+    stage2.problem_of = problem_of
+    beside.problem_of = problem_of  # it imported the name
+    stage2._WindowNLP._variable_bounds = variable_bounds
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("variant", choices=VARIANTS, help="what changes in stage 2 (see the module docstring)")
@@ -158,20 +222,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fraction", type=float, default=0.0, help="band-slow: the band at standstill, a share of μ")
     ap.add_argument("--smooth-gain", type=float, default=10.0, help="smooth-slow: the weight's rise at standstill")
     ap.add_argument("--lowpass-hz", type=float, default=40.0, help="lowpass: the correction's cut-off, Hz")
+    ap.add_argument("--cap-um", type=float, default=20.0, help="push-cap, rest-hold: the bound about r0, µm")
+    ap.add_argument("--after-s", type=float, default=0.025, help="push-cap: how long after a start it holds, s")
     ap.add_argument("--json", action="store_true", help="print one JSON line per part and a_max")
     args = ap.parse_args(argv)
     if not args.speed_m_s > 0 or not 0 <= args.fraction <= 1 or args.smooth_gain < 0 or not args.lowpass_hz > 0:
         ap.error("--speed-m-s and --lowpass-hz must be positive, --fraction within [0, 1], --smooth-gain >= 0")
     if not 0 <= args.min_speed_m_s < args.speed_m_s:
         ap.error("--min-speed-m-s must be within [0, --speed-m-s)")
+    if args.cap_um < 0 or args.after_s < 0:
+        ap.error("--cap-um and --after-s must be >= 0")
     if args.variant == "band-slow":
         band_slow(args.speed_m_s, args.fraction)
     elif args.variant == "smooth-slow":
         smooth_slow(args.speed_m_s, args.smooth_gain)
     elif args.variant == "lowpass":
         lowpass(args.lowpass_hz)
-    else:
+    elif args.variant == "no-reversal":
         no_reversal(args.min_speed_m_s, args.speed_m_s)
+    else:
+        bounds_about_r0(args.variant, args.cap_um, args.after_s)
     seeds = seeds_from(args.seeds)
     for source in parts_from(args.parts):
         for a in (float(v) for v in args.amax.split(",")):

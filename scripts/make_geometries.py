@@ -15,6 +15,11 @@
   cubic Béziers (Hermite interpolation of the analytic surface, error < 1 µm), the notch straight lines.
 
 Usage: ``python scripts/make_geometries.py [--out DIR] [--check]`` (``--check``: exit 1 if a file differs).
+
+``--check-parts DIR`` writes, instead, the parts made to measure the first try on parts that are not bundled and
+that no setting was chosen on (``docs/results/first_try_check_parts.md``): the letters k, m, w, e like the bundled
+ones, a five-pointed star (sharp corners at 36°), a closed cubic blob (smooth, varying curvature) and a bracket
+(a rounded rectangle of four arcs, a circular hole and a square hole, in a translated group).
 """
 
 from __future__ import annotations
@@ -126,14 +131,60 @@ def build() -> dict[str, str]:
     return files
 
 
+CHECK_LETTERS = ("k", "m", "w", "e")
+
+
+def star_svg() -> str:
+    """A five-pointed star, 40 mm across its points (outer radius 20 mm, inner 8 mm), as one straight-line path."""
+    points = []
+    for k in range(10):
+        radius = 20.0 if k % 2 == 0 else 8.0
+        angle = math.pi / 2 + k * math.pi / 5
+        points.append((25.0 + radius * math.cos(angle), 25.0 - radius * math.sin(angle)))
+    d = "M" + " L".join(f"{_num(x)},{_num(y)}" for x, y in points) + " Z"
+    return svg_document(50.0, 50.0, [("star", d)], "a check part of scripts/make_geometries.py")
+
+
+BLOB_SVG = """<?xml version="1.0" encoding="UTF-8"?>
+<!-- a check part of scripts/make_geometries.py: relative, smooth cubic commands -->
+<svg xmlns="http://www.w3.org/2000/svg" width="45mm" height="35mm" viewBox="0 0 45 35">
+  <path id="blob" fill="none" stroke="black"
+    d="M 5 17 c 0 -10 10 -14 18 -10 s 16 -2 17 8 s -6 16 -16 14 s -19 -2 -19 -12 z"/>
+</svg>
+"""
+
+BRACKET_SVG = """<?xml version="1.0" encoding="UTF-8"?>
+<!-- a check part of scripts/make_geometries.py: arcs, a circle and a relative path in a group -->
+<svg xmlns="http://www.w3.org/2000/svg" width="60mm" height="40mm" viewBox="0 0 60 40">
+  <g transform="translate(5,5)">
+    <path fill="none" stroke="black"
+      d="M 5 0 H 45 A 5 5 0 0 1 50 5 V 25 A 5 5 0 0 1 45 30 H 5 A 5 5 0 0 1 0 25 V 5 A 5 5 0 0 1 5 0 Z"/>
+    <circle cx="15" cy="15" r="6" fill="none" stroke="black"/>
+    <path fill="none" stroke="black" d="m 30 10 l 10 0 l 0 10 l -10 0 z"/>
+  </g>
+</svg>
+"""
+
+
+def check_parts() -> dict[str, str]:
+    """File name → SVG text of the check parts (not bundled)."""
+    files = {f"letter_{ch}.svg": glyph_svg(ch, LETTER_HEIGHT_MM) for ch in CHECK_LETTERS}
+    files.update({"star.svg": star_svg(), "blob.svg": BLOB_SVG, "bracket.svg": BRACKET_SVG})
+    return files
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent.parent / "geometries")
     ap.add_argument("--check", action="store_true", help="only compare with the files in --out; exit 1 if any differ")
+    ap.add_argument("--check-parts", type=Path, metavar="DIR", help="write the (not bundled) check parts into DIR")
     args = ap.parse_args(argv)
+    if args.check_parts is not None:
+        args.check_parts.mkdir(parents=True, exist_ok=True)
+    out, files = (args.check_parts, check_parts()) if args.check_parts is not None else (args.out, build())
     differ = []
-    for name, text in build().items():
-        target = args.out / name
+    for name, text in files.items():
+        target = out / name
         if args.check:
             if not target.is_file() or target.read_text(encoding="utf-8") != text:
                 differ.append(name)

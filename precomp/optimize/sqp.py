@@ -194,6 +194,7 @@ def solve(nlp: _WindowNLP) -> tuple[np.ndarray, str, int]:
         lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
         lbx[:n_dr] = np.maximum(lbx[:n_dr], x[:n_dr] - radius)
         ubx[:n_dr] = np.minimum(ubx[:n_dr], x[:n_dr] + radius)
+        lbx[:n_dr] = np.minimum(lbx[:n_dr], ubx[:n_dr])  # an iterate past a bound by the QP's tolerance: no l > u
         y, lifted = _tightened_step(nlp, qp, a_values, nlp.lbg - g + Ax, nlp.ubg - g + Ax, lbx, ubx, x)
         step = y[:n_dr] - x[:n_dr]
         if not np.all(np.isfinite(step)):
