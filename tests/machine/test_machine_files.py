@@ -237,3 +237,10 @@ def test_a_negative_origin_is_taken_as_the_pair_it_is(tmp_path: Path, capsys) ->
         main(["baseline", "letter_r.svg", "--time", "2", "-o", str(ref), "--origin", "-50"])
     err = capsys.readouterr().err.strip().splitlines()
     assert exit_.value.code == 2 and len(err) == 1 and "--origin" in err[0] and "X,Y" in err[0], err
+
+
+def test_the_check_machine_is_the_file_its_zoo_rows_were_measured_on() -> None:
+    path = Path(__file__).resolve().parents[2] / "scripts" / "check_machines" / "xy_probe_mid.toml"
+    machine = load_machine(str(path))
+    assert machine.name == "xy_probe_mid" and machine.preset_hash == "7ad9d2b7e60cb846"  # docs/results/zoo.md
+    assert machine.name not in bundled_presets()
