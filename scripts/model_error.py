@@ -3,11 +3,11 @@
 Usage: python scripts/model_error.py REF.npz|REF.csv PART.svg [--models DIR] [--seed 0] [--top 8] [--json]
 
 For an optimized reference (``precomp optimize PART --amax A -o REF.npz``) the measured L∞ is often set by one
-sample where the ANNs mispredict the machine; the optimizer cannot see that. This runs REF on the default
-simulated stage (seed ``--seed``), predicts each axis with the ANNs of ``--models`` (default: the shipped ones)
-from the setpoints the loop received, and prints, for the ``--top`` samples of largest contour deviation, the
-time, the deviation, each axis's model error (measured − predicted) and the reference velocity. The part is
-placed as ``precomp optimize`` places it (centred). Units: µm, mm/s, s.
+sample where the ANNs mispredict the machine; the optimizer cannot see that. This runs REF on the simulated
+machine the models were made for (seed ``--seed``), predicts each axis with the ANNs of ``--models`` (default: the
+shipped ones) from the setpoints the loop received, and prints, for the ``--top`` samples of largest contour
+deviation, the time, the deviation, each axis's model error (measured − predicted) and the reference velocity. The
+part is placed as ``precomp optimize`` places it (on the workspace's centre). Units: µm, mm/s, s.
 """
 
 from __future__ import annotations
@@ -30,14 +30,14 @@ def model_error(ref_path: str, part: str, models_dir: str | None, seed: int, top
     from precomp.cli._common import resolve_part
     from precomp.evaluate import evaluate_run
     from precomp.ident.bundle import ModelBundle
-    from precomp.machine import load_machine, setpoints
+    from precomp.machine import setpoints
     from precomp.trajectory import load
 
-    machine = load_machine()
+    machine, models = ModelBundle.load_with_machine(models_dir)  # the machine the models were made for
     ref = load(ref_path)
     run = machine.run(ref, seed=seed)
-    deviation_um = evaluate_run(run.output, resolve_part(part)).closest.distance_m * 1e6
-    predicted = ModelBundle.load(models_dir, machine).predict(setpoints(run))["ann"]
+    deviation_um = evaluate_run(run.output, resolve_part(part), limits=machine.limits).closest.distance_m * 1e6
+    predicted = models.predict(setpoints(run))["ann"]
     error_um = (run.output.r - predicted) * 1e6
     velocity_mm_s = np.gradient(ref.r, axis=0) * ref.rate_hz * 1e3
     worst = np.argsort(deviation_um)[::-1][:top]
