@@ -15,7 +15,15 @@ from precomp.errors import LimitViolation, PrecompError
 from precomp.ident.bundle import ModelBundle
 from precomp.ident.io import machine_of_models
 from precomp.machine import ExternalMachine, load_machine
-from precomp.machine.presets import TEMPLATE, bundled_presets, check_preset, load_preset, preset_hash
+from precomp.machine.presets import (
+    DEFAULT_PRESET,
+    TEMPLATE,
+    bundled_presets,
+    check_preset,
+    load_preset,
+    preset_hash,
+    preset_path,
+)
 from precomp.trajectory import Trajectory
 
 EXTERNAL = tomllib.loads(TEMPLATE.read_text(encoding="utf-8"))
@@ -84,7 +92,7 @@ def test_a_malformed_machine_file_is_refused_in_one_line(change, needle: str) ->
 
 
 def test_a_simulated_file_missing_a_table_is_one_line(tmp_path: Path) -> None:
-    text = (Path(load_preset.__code__.co_filename).with_name("presets") / "xy_linear_motor.toml").read_text()
+    text = preset_path(DEFAULT_PRESET).read_text(encoding="utf-8")
     broken = tmp_path / "broken.toml"
     broken.write_text(text.replace("[friction]", "[friktion]"), encoding="utf-8")
     with pytest.raises(PrecompError, match="not a valid simulated_stage description .*friction"):
@@ -200,7 +208,7 @@ def test_a_part_on_a_one_axis_machine_is_one_line(tmp_path: Path, capsys) -> Non
 def _off_centre_machine(tmp_path: Path) -> Path:
     """The default machine file with its workspace moved to x 0..300 mm, y 0..200 mm (a workspace like many
     real stages', which does not hold the origin)."""
-    text = (Path(__file__).resolve().parents[2] / "precomp/machine/presets/xy_linear_motor.toml").read_text("utf-8")
+    text = preset_path(DEFAULT_PRESET).read_text(encoding="utf-8")
     text = text.replace('name = "xy_linear_motor"', 'name = "xy_off_centre"')
     text = text.replace("workspace_m = [[-0.19, 0.19], [-0.19, 0.19]]", "workspace_m = [[0.0, 0.3], [0.0, 0.2]]")
     text = text.replace("track_end_m = [[-0.21, 0.21], [-0.21, 0.21]]", "track_end_m = [[-0.02, 0.32], [-0.02, 0.22]]")

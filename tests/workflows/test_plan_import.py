@@ -22,6 +22,7 @@ from precomp.errors import PrecompError
 from precomp.excite import load_config
 from precomp.logs import read_run
 from precomp.machine import load_machine
+from precomp.machine.presets import DEFAULT_PRESET, preset_path
 from precomp.trajectory import Trajectory
 from precomp.workflows.collect import make_plan, make_reference
 from precomp.workflows.import_logs import import_logs, parse_columns, parse_units
@@ -334,7 +335,7 @@ def test_collect_and_learn_refuse_a_simulated_machine_at_another_rate_before_any
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     # learn used to collect and train at 400 Hz and only then refuse the models for a 1 kHz machine
-    text = (Path(__file__).resolve().parents[2] / "precomp/machine/presets/xy_linear_motor.toml").read_text("utf-8")
+    text = preset_path(DEFAULT_PRESET).read_text(encoding="utf-8")
     fast = tmp_path / "fast.toml"
     fast.write_text(text.replace('name = "xy_linear_motor"', 'name = "xy_1khz"\nrate_hz = 1000.0', 1), "utf-8")
     collect = ["collect", "--machine", str(fast), "--minutes", "0.1", "--no-progress", "-o", str(tmp_path / "c")]
