@@ -182,6 +182,14 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
             "plus those runs (settings: generations.toml; > 1 needs precomp.optimize)"
         ),
     )
+    p.add_argument(
+        "--generation-settings",
+        type=Path,
+        default=None,
+        metavar="FILE.toml",
+        help="settings of the generations: a copy of precomp/workflows/generations.toml with values changed, every "
+        "key present (default: the package's)",
+    )
     check.add_machine_option(p, "the one recorded in the runs")
     p.add_argument(
         "--initial-models",
@@ -226,6 +234,7 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
 def cmd_train(args: argparse.Namespace) -> int:
     """``precomp train DATA... -o models/``."""
     _check_train(args)
+    generation_settings = _generation_settings(args.generation_settings)  # before any data is read
     options: dict[str, Any] = {"device": args.device}
     for key in ("epochs", "seed", "batch_size", "lr", "max_time_s", "threads"):
         if getattr(args, key) is not None:
@@ -241,6 +250,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         workers=args.workers,
         initial_models=args.initial_models,
         members=args.members,
+        config=generation_settings,
         **options,
     )
     if args.json:
@@ -263,6 +273,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _generation_settings(path: Path | None) -> Any:
+    """The ``--generation-settings`` file's settings, validated (None: the package's)."""
+    if path is None:
+        return None
+    from precomp.workflows.generations import GenerationSettings
+
+    return check.parsed("--generation-settings", GenerationSettings.load, path)
+
+
 def _check_train(args: argparse.Namespace) -> None:
     """Every option of ``train``, before any data is read."""
     check.at_least(args.epochs, 1, "--epochs")
@@ -278,6 +297,8 @@ def _check_train(args: argparse.Namespace) -> None:
         raise PrecompError(f"--axes: expected comma-separated axis names (e.g. x,y), got {args.axes!r}")
     if args.initial_models is not None and not args.initial_models.is_dir():
         raise PrecompError(f"--initial-models: {args.initial_models}: no such model folder")
+    if args.generation_settings is not None and args.generations < 2:
+        raise PrecompError("--generation-settings: the settings of training generations need --generations >= 2")
     check.output_dir(args.output, "-o")
 
 

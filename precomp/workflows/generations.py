@@ -7,6 +7,7 @@ and added to the data of generation g + 1: the loop optimise → run → retrain
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import zlib
@@ -34,7 +35,7 @@ from precomp.ident.ann import (
     train_models,
 )
 from precomp.ident.bundle import ModelBundle
-from precomp.ident.io import expand_data_paths, machine_info, machine_of_runs, read_metadata
+from precomp.ident.io import expand_data_paths, machine_info, machine_of_runs, read_metadata, write_metadata
 from precomp.logs import read_run, write_run
 from precomp.machine import load_machine
 from precomp.optimize.pipeline import optimize_contour
@@ -69,12 +70,13 @@ class FurtherSettings:
 @dataclass(frozen=True)
 class GenerationSettings:
     """``generations.toml``: ``contours`` per generation, their circumradius range ``contour_radius_m`` (m) and
-    a_max range ``amax_m_s2`` (m/s²), both log-uniform; the perturbed copies (``perturb``) and the further
-    training (``further``)."""
+    a_max range ``amax_m_s2`` (m/s²), both log-uniform, the share ``rectilinear_fraction`` of them with
+    axis-parallel edges; the perturbed copies (``perturb``) and the further training (``further``)."""
 
     contours: int
     contour_radius_m: tuple[float, float]
     amax_m_s2: tuple[float, float]
+    rectilinear_fraction: float
     perturb: PerturbSettings
     further: FurtherSettings
 
@@ -91,6 +93,8 @@ class GenerationSettings:
             raise PrecompError("generations.toml: need contours >= 1, copies >= 0, epochs >= 1 and repeat >= 1")
         if any(not 0 < lo <= hi for lo, hi in ranges) or fu.lr <= 0 or not 0 < fu.replay_fraction <= 1:
             raise PrecompError("generations.toml: ranges need 0 < lo <= hi, lr > 0 and 0 < replay_fraction <= 1")
+        if not 0 <= self.rectilinear_fraction <= 1:
+            raise PrecompError("generations.toml: rectilinear_fraction must lie in [0, 1]")
 
     def with_changes(self, **changes: Any) -> GenerationSettings:
         """A copy with top-level keys changed (e.g. ``contours=2``), checked like the file."""
@@ -100,7 +104,9 @@ class GenerationSettings:
 
 
 def generation_contours(rng: np.random.Generator, limits: Any, cfg: GenerationSettings) -> list[tuple[Contour, float]]:
-    """The parts of one generation: random part-like contours (``precomp.excite.random_contour``) with an a_max each.
+    """The parts of one generation: random part-like contours (``precomp.excite.random_contour``, or with the share
+    ``rectilinear_fraction`` ``precomp.excite.rectilinear_contour``: axis-parallel edges, so that at each corner an
+    axis starts from rest) with an a_max each.
 
     Returns ``[(Contour, a_max in m/s²), ...]``; the contours are counter-clockwise and lie in the workspace with
     the excitation's margin.
@@ -111,7 +117,10 @@ def generation_contours(rng: np.random.Generator, limits: Any, cfg: GenerationSe
     for k in range(int(cfg.contours)):
         radius = excite.log_uniform(rng, cfg.contour_radius_m)
         centre = np.array([rng.uniform(lo[i] + radius, hi[i] - radius) for i in range(2)])
-        pts = excite.random_contour(rng, centre, radius)[:-1]
+        # no draw at all when the share is 0: the contours of settings without rectilinear ones stay as they were
+        rectilinear = cfg.rectilinear_fraction > 0 and rng.random() < cfg.rectilinear_fraction
+        make = excite.rectilinear_contour if rectilinear else excite.random_contour
+        pts = make(rng, centre, radius)[:-1]
         contour = Contour(pts, name=f"contour_{k}")
         if contour.signed_area < 0:
             contour = Contour(pts[::-1], name=f"contour_{k}")
@@ -302,6 +311,9 @@ def train(
         meta = train_further(models_dir, target, paths, generation_paths, gen, cfg.further, workers, progress)
         _carry(lti, target)
         models_dir = target
+    if generations > 1:  # which contours and corrections the generations were made of, for the folder's record
+        meta["generation_settings"] = dataclasses.asdict(cfg)
+        write_metadata(out / "metadata.json", meta)
     return meta
 
 

@@ -156,6 +156,12 @@ def test_the_program_file_of_a_part_with_two_contours_is_checked_before_solving(
         (["train", "DIR", "-o", "DIR/m", "--generations", "0"], "--generations", "at least 1"),
         (["train", "DIR", "-o", "DIR/m", "--seed", "-1"], "--seed", "from 0"),
         (["train", "DIR", "-o", "DIR/m", "--axes", ","], "--axes", "axis names"),
+        (["train", "DIR", "-o", "DIR/m", "--generation-settings", "DIR/g.toml"], "--generation-settings", ">= 2"),
+        (
+            ["train", "DIR", "-o", "DIR/m", "--generations", "2", "--generation-settings", "DIR/g.toml"],
+            "--generation-settings",
+            "no such configuration file",
+        ),
         (["identify", "DIR", "-o", "DIR/lti.json", "--order", "0"], "--order", "at least 1"),
         (["sweep", "letter_r", "--amax", "1", "-o", "DIR/s", "--workers", "0"], "--workers", "at least 1"),
         (["sweep", "letter_r", "--amax", "1", "-o", "DIR/s", "--tol-um", "0"], "--tol-um", "positive"),
@@ -171,6 +177,25 @@ def test_numbers_that_cannot_work_are_refused_at_once(files, capsys, argv, flag,
     before = listing(files["dir"])
     refused(capsys, args, flag, needle)
     assert listing(files["dir"]) == before
+
+
+def test_a_generation_settings_file_is_read_like_the_package_one(files, capsys):
+    """``train --generation-settings``: a copy of generations.toml with a value that cannot work is refused in one
+    line naming the flag and the key, before any data is read; a good copy passes on to the data (here: none)."""
+    from precomp.workflows.generations import CONFIG_PATH
+
+    text = CONFIG_PATH.read_text(encoding="utf-8")
+    bad, good = files["dir"] / "bad.toml", files["dir"] / "good.toml"
+    assert "rectilinear_fraction = 0.5" in text
+    bad.write_text(text.replace("rectilinear_fraction = 0.5", "rectilinear_fraction = 1.5"), encoding="utf-8")
+    good.write_text(text.replace("rectilinear_fraction = 0.5", "rectilinear_fraction = 0.0"), encoding="utf-8")
+    argv = ["train", files["dir"] / "empty", "-o", files["dir"] / "m", "--generations", "2"]
+    (files["dir"] / "empty").mkdir()
+    refused(capsys, [*argv, "--generation-settings", bad], "--generation-settings", "rectilinear_fraction")
+    assert main([str(a) for a in [*argv, "--generation-settings", good]]) == 2
+    err = capsys.readouterr().err
+    assert "--generation-settings" not in err and "empty" in err  # refused for the data, not the settings
+    assert not (files["dir"] / "m").exists()
 
 
 # --------------------------------------------------------------------------- sizes that cannot fit

@@ -100,6 +100,69 @@ def test_generation_contours_are_seeded_closed_and_in_the_workspace():
         assert np.all(ca.points >= limits.position_m[:, 0]) and np.all(ca.points <= limits.position_m[:, 1])
 
 
+def test_rectilinear_fraction_makes_axis_parallel_contours_and_zero_leaves_the_draw_alone():
+    """rectilinear_fraction 1: every edge of every contour is axis-parallel (one axis at rest along it); 0: the
+    contours of the settings before the key (the shipped networks' generation), none of them rectilinear; the
+    default mixes both."""
+    limits = load_machine("xy_linear_motor").limits
+    mixed = generations.generation_contours(
+        np.random.default_rng(3), limits, GenerationSettings.load().with_changes(contours=40)
+    )
+    cfg = GenerationSettings.load().with_changes(contours=6, rectilinear_fraction=0.0)
+
+    def axis_parallel(contour) -> bool:
+        d = np.diff(np.vstack([contour.points, contour.points[:1]]), axis=0)
+        straight = np.hypot(*d.T) > 1e-4  # fillet arcs are sampled finely; edges are long
+        return bool(np.all(np.min(np.abs(d[straight]), axis=1) < 1e-9))
+
+    rect = generations.generation_contours(np.random.default_rng(3), limits, cfg.with_changes(rectilinear_fraction=1))
+    plain = generations.generation_contours(np.random.default_rng(3), limits, cfg)
+    assert all(axis_parallel(c) for c, _ in rect)
+    assert not any(axis_parallel(c) for c, _ in plain)
+    rng = np.random.default_rng(3)  # the draw of a star-shaped contour, by hand: what fraction 0 must give
+    margin = generations.excite.load_config().workspace_margin_m
+    radius = generations.excite.log_uniform(rng, cfg.contour_radius_m)
+    lo, hi = limits.position_m[:, 0] + margin, limits.position_m[:, 1] - margin
+    centre = np.array([rng.uniform(lo[i] + radius, hi[i] - radius) for i in range(2)])
+    pts = generations.excite.random_contour(rng, centre, radius)[:-1]
+    first = plain[0][0].points  # the same points, perhaps reversed to run counter-clockwise
+    np.testing.assert_array_equal(np.sort(first, axis=0), np.sort(pts, axis=0))
+    assert 10 <= sum(axis_parallel(c) for c, _ in mixed) <= 30  # the default's share, 0.5, of 40
+    with pytest.raises(PrecompError, match="rectilinear_fraction"):
+        cfg.with_changes(rectilinear_fraction=1.5)
+
+
+def test_a_generation_records_the_settings_it_was_made_with(tmp_path):
+    """The whole loop, one contour: the shipped networks stand for generation 1, optimise a contour drawn under the
+    settings given, and the folder's metadata.json says which settings those were."""
+    pytest.importorskip("casadi")
+    import shutil
+
+    from precomp.ident.bundle import ModelBundle
+    from precomp.ident.io import read_metadata
+    from precomp.logs import write_run
+    from tests.ident.test_ann import _machine_meta, _run
+
+    meta = _machine_meta(load_preset())
+    data = [tmp_path / "data" / f"run_{k}.mcap" for k in range(2)]
+    for k, path in enumerate(data):
+        path.parent.mkdir(exist_ok=True)
+        write_run(_run(600, 20 + k, meta=meta), path)
+    first = tmp_path / "gen1"
+    shutil.copytree(default_models_dir(), first, ignore=shutil.ignore_patterns("feedforward"))
+    further = FurtherSettings(epochs=1, lr=1e-5, replay_fraction=1.0, repeat=1)
+    cfg = GenerationSettings.load().with_changes(contours=1, rectilinear_fraction=1.0, further=further)
+    cfg = cfg.with_changes(perturb=PerturbSettings(copies=0, rms_m=cfg.perturb.rms_m, width_s=cfg.perturb.width_s))
+    out = tmp_path / "gen2"
+    generations.train(data, out, generations=2, initial_models=first, seed=0, config=cfg, progress=False)
+    recorded = read_metadata(out / "metadata.json")
+    settings = recorded["generation_settings"]
+    assert recorded["generation"] == 2
+    assert settings["rectilinear_fraction"] == 1.0 and settings["contours"] == 1 and settings["perturb"]["copies"] == 0
+    assert len(list((out / "generation_1").glob("*.mcap"))) == 1
+    assert len(ModelBundle.load(out, load_machine("xy_linear_motor")).ann["x"].members) == 3  # the folder still loads
+
+
 def test_generations_need_the_lti_model_before_any_training(tmp_path):
     """The generations optimise parts: without an LTI model in the output folder they stop at once, not after
     generation 1's training."""
