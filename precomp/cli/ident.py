@@ -16,7 +16,7 @@ from precomp.ident.lti import SubspaceIdentifier
 from precomp.ident.validate import save_report, validate_models
 from precomp.logs import read_run
 from precomp.machine import load_machine
-from precomp.workflows.generations import train
+from precomp.workflows.generations import GenerationSettings, train
 from precomp.workflows.learn import learn
 
 
@@ -273,12 +273,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _generation_settings(path: Path | None) -> Any:
+def _generation_settings(path: Path | None) -> GenerationSettings | None:
     """The ``--generation-settings`` file's settings, validated (None: the package's)."""
     if path is None:
         return None
-    from precomp.workflows.generations import GenerationSettings
-
     return check.parsed("--generation-settings", GenerationSettings.load, path)
 
 
