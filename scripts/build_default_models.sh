@@ -6,8 +6,8 @@
 # libm variants can differ in the last bit and the simulated data with them: models of the same quality, not the
 # same bytes (models/README.md says what was measured).
 #   scripts/build_default_models.sh [MODELS_DIR] [DATA_DIR]
-# Takes about 1 h 30 min on 2 cores (collect 1.5-2.5 min, identify 1.5 min, each member's two axes trained in
-# parallel 17-22 min, the generation's 240 contours 7 min and its further training 8 min, validation 1 min).
+# Takes about 1 h 30 min on 2 cores (collect 1.5-2.5 min, identify 1.5 min twice, each member's two axes trained in
+# parallel 17-22 min, the generation's 240 contours 11 min and its further training 9 min, validation 2 min).
 set -euo pipefail
 models=${1:-models}
 data=${2:-data/default}
@@ -15,17 +15,20 @@ seed=${SEED:-0}
 export OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 
 precomp collect -o "$data" --minutes 300 --seed "$seed" --workers 2
-# --order 4: the order every shipped result was measured with (identify now chooses the order from the data, 8 on
-# these data; docs/identification.md "The LTI model's order" has what that changes)
-precomp identify "$data" -o "$models/lti.json" --order 4
+# The training generation below optimised its contours with the joint order-4 model (identify chooses the order
+# from the data, 8 on these data: docs/identification.md "The LTI model's order"), so generation 1's folder gets
+# that one; the shipped lti.json is one model of 2 states per axis ("Per-axis models" there), since stop 29.
 gen1="$data/models_generation_1"
-mkdir -p "$gen1" && cp "$models/lti.json" "$gen1/"
+mkdir -p "$gen1"
+precomp identify "$data" -o "$gen1/lti.json" --order 4
 precomp train "$data" -o "$gen1" --seed "$seed" --threads 1 --workers 2 --members 3
-# generation 2 (docs/identification.md, "Training generations": a third was measured worse); its contours' runs go
-# to $models/generation_1/, which is not shipped. The shipped generation was made at 286c8cf, before stage 2's start
-# rule; since then this step trains other networks, measured worse (models/README.md): run the script at 286c8cf to
-# rebuild the shipped files.
+# generation 2 (docs/identification.md, "Training generations": a third was measured worse), half of its contours
+# rectilinear (precomp/workflows/generations.toml); its contours' runs go to $models/generation_1/, which is not
+# shipped. Run at 631cbc4 from the generation-1 networks, this step gave the shipped networks' weights bit for bit
+# (only the recorded training times differ; models/README.md).
 precomp train "$data" -o "$models" --seed "$seed" --workers 2 --generations 2 --initial-models "$gen1"
 rm -rf "$models/generation_1"
+# train copied generation 1's lti.json into $models: the shipped one replaces it
+precomp identify "$data" -o "$models/lti.json" --per-axis --order 2
 # the report beside the models (models/validation.json), whose part errors optimize prints
 precomp validate-models --models "$models" --data "$data" --save

@@ -47,8 +47,15 @@ def _register_identify(sub: argparse._SubParsersAction) -> None:
         "--order",
         type=int,
         default=None,
-        help="state dimension (default: chosen from the data by the held-out error of each of lti.toml [order]'s "
-        "candidates)",
+        help="state dimension, each axis's with --per-axis (default: chosen from the data by the held-out error of "
+        "each of lti.toml [order]'s candidates)",
+    )
+    p.add_argument(
+        "--per-axis",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="one model per axis (its reference to its position), joined without coupling between the axes "
+        "(default: lti.toml [subspace] per_axis)",
     )
     p.add_argument("--horizon", type=int, default=None, help="past/future block rows in samples (default 20)")
     check.add_machine_option(p, "the one recorded in the runs")
@@ -84,7 +91,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
             )
         machine = given
     options: dict[str, Any] = {"progress": not args.no_progress}
-    for key in ("order", "horizon", "refine"):
+    for key in ("order", "horizon", "refine", "per_axis"):
         if getattr(args, key) is not None:
             options[key] = getattr(args, key)
     if args.feedthrough:
@@ -135,6 +142,10 @@ def format_report(report: dict[str, Any]) -> str:
     lines.append(f"DC gain: [{gain}]  (max deviation from I {report['dc_gain_error']:.2e})")
     if report.get("order_selection"):
         lines.append(order_line(report["order_selection"]))
+    for axis, part in report.get("per_axis", {}).items():
+        lines.append(f"axis {axis} on its own: order {part['order']}")
+        if part.get("order_selection"):
+            lines.append("  " + order_line(part["order_selection"]))
     lines.append("free-run simulation error on the data:")
     for axis, f in report.get("fit", {}).items():
         lines.append(f"  {axis}: {f['rms_um']:.3f} um RMS, fit {f['fit_percent']:.4f} %")

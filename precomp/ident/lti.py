@@ -494,11 +494,13 @@ def _hankel_rows(u: np.ndarray, y: np.ndarray, p: int, f: int, a: int, b: int) -
 
 @dataclass(frozen=True)
 class SubspaceSettings:
-    """``lti.toml [subspace]``: Hankel block rows (samples), feedthrough, rows per QR update."""
+    """``lti.toml [subspace]``: Hankel block rows (samples), feedthrough, rows per QR update, and whether each axis
+    is identified on its own (``per_axis``)."""
 
     horizon: int
     feedthrough: bool
     chunk_rows: int
+    per_axis: bool
 
 
 @dataclass(frozen=True)
@@ -573,7 +575,9 @@ class SubspaceIdentifier:
     ``feedthrough``: estimate D (else D = 0); ``refine``: output-error refinement on at most
     ``refine_max_samples`` samples (whole runs from their start), ``refine_max_nfev`` residual
     evaluations and ``refine_max_time_s`` seconds (then the best parameters so far are kept);
-    ``chunk_rows``: Hankel rows per QR update. Defaults: ``precomp/ident/lti.toml``.
+    ``chunk_rows``: Hankel rows per QR update; ``per_axis``: one model per axis from its own reference to its own
+    position (``order``: each axis's), joined block-diagonally, so that the model has no coupling between the
+    axes (:meth:`fit_per_axis`). Defaults: ``precomp/ident/lti.toml``.
     After :meth:`fit`: ``model_`` (an :class:`LTIModel`), ``singular_values_``, ``timing_`` (s) and, where the
     order was chosen, ``order_selection_`` (also in the model's report).
     """
@@ -586,6 +590,7 @@ class SubspaceIdentifier:
     refine_max_nfev: int = DEFAULTS.refine.max_nfev
     refine_max_time_s: float = DEFAULTS.refine.max_time_s
     chunk_rows: int = DEFAULTS.subspace.chunk_rows
+    per_axis: bool = DEFAULTS.subspace.per_axis
     warn_dc_gain: float = DEFAULTS.checks.warn_dc_gain
     max_dc_gain: float = DEFAULTS.checks.max_dc_gain
     order_candidates: tuple[int, ...] = DEFAULTS.order.candidates
@@ -721,6 +726,8 @@ class SubspaceIdentifier:
             rate = 1.0 / dt_s
         dt = 1.0 / rate
         ny = pairs[0][1].shape[1]
+        if self.per_axis and ny > 1:
+            return self.fit_per_axis(pairs, dt, axes if axes is not None else run_axes)
         if self.order is None:
             acc, order, selection = self.select_order(pairs)
         else:
@@ -758,6 +765,49 @@ class SubspaceIdentifier:
         report["warnings"] = notes + _check_model(model, self.warn_dc_gain, self.max_dc_gain)
         self.model_ = model
         self.singular_values_ = s
+        return model
+
+    def fit_per_axis(self, pairs: Sequence[Pair], dt_s: float, axes: Sequence[str] | None = None) -> LTIModel:
+        """One model per axis, each identified (order chosen or given, refined) from that axis's reference to its
+        position alone, joined block-diagonally: A = diag(A_x, A_y, …), B and C likewise, D = 0 off the diagonal.
+
+        The model then has no path from one axis's reference to another's position. A MIMO model of two separate
+        loops shares its modes between the axes and fits small cross terms; stage 1 inverts them, e.g. a 72 µm
+        kick of a resting y axis where x stops hard (docs/identification.md, "Per-axis models"). The report
+        holds each axis's own report under ``per_axis`` and the joined model's free-run error under ``fit``.
+        """
+        import time
+
+        t_start = time.perf_counter()
+        nu, ny = pairs[0][0].shape[1], pairs[0][1].shape[1]
+        if nu != ny:
+            raise PrecompError(f"per-axis identification needs one reference per measured axis, got {nu} and {ny}")
+        names = tuple(axes) if axes is not None else _default_axes(ny)
+        single = dataclasses.replace(self, per_axis=False)
+        parts: list[LTIModel] = []
+        timing: dict[str, float] = {}
+        for j, name in enumerate(names):
+            parts.append(single.fit([(u[:, [j]], y[:, [j]]) for u, y in pairs], dt_s, axes=(name,)))
+            timing.update({f"{name}_{k}": v for k, v in single.timing_.items()})
+        A, B, C, D = (scipy.linalg.block_diag(*(getattr(m, k) for m in parts)) for k in "ABCD")
+        model = LTIModel(A, B, C, D, dt_s, names)
+        rms = _rms_errors(*model.discretize(1.0 / dt_s), pairs)
+        report = {
+            "method": parts[0].report["method"] + ", per axis",
+            "horizon": self.horizon,
+            "feedthrough": self.feedthrough,
+            "n_runs": len(pairs),
+            "n_samples": int(sum(u.shape[0] for u, _ in pairs)),
+            "fit": _fit_table(rms, pairs, names),
+            "per_axis": {name: {**m.report, "order": m.order} for name, m in zip(names, parts, strict=True)},
+        }
+        model = LTIModel(A, B, C, D, dt_s, names, (), report)
+        notes = [f"{name}: {w}" for name, m in zip(names, parts, strict=True) for w in m.report.get("warnings", [])]
+        report["warnings"] = notes + _check_model(model, self.warn_dc_gain, self.max_dc_gain)
+        self.timing_ = {**timing, "total_s": time.perf_counter() - t_start}
+        self.order_selection_ = None
+        self.model_ = model
+        self.singular_values_ = np.array([])
         return model
 
     def _subspace(self, acc: StreamedR, pairs: Sequence[Pair], order: int) -> tuple[Any, ...]:

@@ -70,6 +70,13 @@ def _nan(state) -> None:
     state["state_dict"]["mlp.0.weight"][0, 0] = float("nan")
 
 
+def _edit_lti(folder: Path) -> None:
+    """One entry of A changed in the last digits, the checksum left as it was."""
+    obj = json.loads((folder / "lti.json").read_text())
+    obj["A"][0][0] *= 1 + 1e-9
+    (folder / "lti.json").write_text(json.dumps(obj))
+
+
 @pytest.mark.parametrize(
     ("damage", "message"),
     [
@@ -82,10 +89,7 @@ def _nan(state) -> None:
         ),
         (lambda f: _edit_state(f, _nan), "ann_x.pt: the model(?:'s content)? does not match (?:the|its own) checksum"),
         (lambda f: (f / "lti.json").write_bytes(os.urandom(300)), "lti.json: cannot read LTI model"),
-        (
-            lambda f: (f / "lti.json").write_text((f / "lti.json").read_text().replace("-281.05", "-281.06")),
-            "lti.json: the model's content does not match its own checksum",
-        ),
+        (_edit_lti, "lti.json: the model's content does not match its own checksum"),
     ],
 )
 def test_damaged_or_swapped_models_are_refused_naming_the_file(folder: Path, machine, damage, message) -> None:

@@ -330,3 +330,48 @@ def test_the_order_is_chosen_on_held_out_runs(true_model):
     np.testing.assert_array_equal(again.A, model.A)
     fixed = lti.SubspaceIdentifier(order=6, refine_max_nfev=20).fit(runs, dt_s=1 / RATE)
     assert fixed.order == 6 and "order_selection" not in fixed.report
+
+
+# --------------------------------------------------------------------------- one model per axis
+
+
+def separate_loops() -> lti.LTIModel:
+    """The example's two loops (15 Hz / ζ 0.6, 25 Hz / ζ 0.4) without its cross terms: separate axes, DC gain I."""
+    A, B = np.zeros((4, 4)), np.zeros((4, 2))
+    for k, (f_hz, zeta) in enumerate(((15.0, 0.6), (25.0, 0.4))):
+        w, i = 2 * np.pi * f_hz, 2 * k
+        A[i, i + 1] = 1.0
+        A[i + 1, i : i + 2] = [-w * w, -2 * zeta * w]
+        B[i + 1, k] = w * w
+    C = np.zeros((2, 4))
+    C[0, 0] = C[1, 2] = 1.0
+    return lti.LTIModel(A, B, C, np.zeros((2, 2)), 1 / RATE)
+
+
+def test_per_axis_models_are_joined_without_coupling():
+    true = separate_loops()
+    runs = make_runs(true, [6000, 5000], 1e-5, seed=4)
+    ident = lti.SubspaceIdentifier(order=2, per_axis=True, refine_max_nfev=20)
+    model = ident.fit(runs, dt_s=1 / RATE)
+    assert model.order == 4 and model.axes == ("x", "y")
+    assert {a: r["order"] for a, r in model.report["per_axis"].items()} == {"x": 2, "y": 2}
+    assert np.max(np.abs(discrete_poles(model) - discrete_poles(true))) < 1e-3
+    # block-diagonal: no path from one axis's reference to the other's position, by construction
+    for m in (model.A, model.B, model.C):
+        assert not m[: m.shape[0] // 2, m.shape[1] // 2 :].any() and not m[m.shape[0] // 2 :, : m.shape[1] // 2].any()
+    step = np.zeros((400, 2))
+    step[50:, 0] = 1e-3
+    out = model.simulate(step, RATE)
+    assert not out[:, 1].any() and abs(out[-1, 0] - 1e-3) < 1e-5
+    np.testing.assert_allclose(model.dc_gain(), np.eye(2), atol=1e-3)
+    for axis in ("x", "y"):  # the joined model's free-run error on all the data: the noise level
+        assert 9 < model.report["fit"][axis]["rms_um"] < 11
+    # the CLI's report says each axis's order
+    from precomp.cli.ident import format_report
+
+    text = format_report(model.fit_report())
+    assert "axis x on its own: order 2" in text and "per axis" in text
+    # one reference per measured axis, or no per-axis model
+    u, y = runs[0]
+    with pytest.raises(PrecompError, match="one reference per measured axis"):
+        ident.fit([(np.hstack([u, u[:, :1]]), y)], dt_s=1 / RATE)
