@@ -726,8 +726,9 @@ class SubspaceIdentifier:
             rate = 1.0 / dt_s
         dt = 1.0 / rate
         ny = pairs[0][1].shape[1]
+        ax = tuple(axes) if axes is not None else (run_axes or _default_axes(ny))
         if self.per_axis and ny > 1:
-            return self.fit_per_axis(pairs, dt, axes if axes is not None else run_axes)
+            return self.fit_per_axis(pairs, dt, ax)
         if self.order is None:
             acc, order, selection = self.select_order(pairs)
         else:
@@ -738,7 +739,6 @@ class SubspaceIdentifier:
         subspace_rms = _rms_errors(A, B, C, D, pairs) if self.refine else None
         A, B, C, D, refine_info = self._refined(A, B, C, D, pairs)
         Ac, Bc = d2c(A, B, dt)
-        ax = tuple(axes) if axes is not None else (run_axes or _default_axes(ny))
         model = LTIModel(Ac, Bc, C, D, dt, ax, tuple(s[: min(len(s), 4 * order + 8)]))
         rms = _rms_errors(*model.discretize(rate), pairs)
         report = {
@@ -767,7 +767,7 @@ class SubspaceIdentifier:
         self.singular_values_ = s
         return model
 
-    def fit_per_axis(self, pairs: Sequence[Pair], dt_s: float, axes: Sequence[str] | None = None) -> LTIModel:
+    def fit_per_axis(self, pairs: Sequence[Pair], dt_s: float, axes: Sequence[str]) -> LTIModel:
         """One model per axis, each identified (order chosen or given, refined) from that axis's reference to its
         position alone, joined block-diagonally: A = diag(A_x, A_y, …), B and C likewise, D = 0 off the diagonal.
 
@@ -775,6 +775,7 @@ class SubspaceIdentifier:
         loops shares its modes between the axes and fits small cross terms; stage 1 inverts them, e.g. a 72 µm
         kick of a resting y axis where x stops hard (docs/identification.md, "Per-axis models"). The report
         holds each axis's own report under ``per_axis`` and the joined model's free-run error under ``fit``.
+        ``pairs`` as :meth:`fit` normalised them, ``axes`` one name per output.
         """
         import time
 
@@ -782,7 +783,7 @@ class SubspaceIdentifier:
         nu, ny = pairs[0][0].shape[1], pairs[0][1].shape[1]
         if nu != ny:
             raise PrecompError(f"per-axis identification needs one reference per measured axis, got {nu} and {ny}")
-        names = tuple(axes) if axes is not None else _default_axes(ny)
+        names = tuple(axes)
         single = dataclasses.replace(self, per_axis=False)
         parts: list[LTIModel] = []
         timing: dict[str, float] = {}
