@@ -6,6 +6,7 @@ Usage:
   python scripts/ilc_study.py response PART --amax A
   python scripts/ilc_study.py dither PART --amax A [--compare-machine FILE]
   python scripts/ilc_study.py repeat PART --amax A [--trials K] [--seed S] [--update U] [options]
+  python scripts/ilc_study.py ideal PART --amax A [--seeds 10]
 
 ``transfer`` (noise taken out): the part's first try r_0 (``optimize_contour``, cached in ``--cache``) is run with
 ``--seeds`` seeds (from 1000, the floor's); the mean output ȳ_0 carries only floor/√S of noise, so its contour error
@@ -31,10 +32,26 @@ minus their mean) spreads its power over frequency.
 ``repeat``: the update alone, without run-to-run noise: K trials and updates from the first try, every run with
 the same seed, so that what changes from trial to trial is only what the update did.
 
+``ideal``: what a perfect ILC would measure, one run at a time: the output of each of the floor's runs of r_0
+(``--seeds`` from ``[floor] first_seed``, refine's floor with the default 10) with its systematic error removed (the
+run's deviation from the mean output, put back on the contour: the floor's own "perfect but noisy" outputs), each
+against issue 20's thresholds, L2 ≤ 1.3 × the floor and L∞ ≥ 85 % better than the same-time baseline (seed 0, as
+``precomp refine`` plays it). ``share_meeting`` is how many of these runs meet each, i.e. how often a final run on
+a fresh seed could meet the criteria if the ILC had removed every systematic error; ``linf_t_s`` is when each
+such run's worst sample comes (s from the start), ``scatter_um`` the runs' standard deviation there (the larger
+axis). ``measured_linf_um`` is the same run as measured and ``systematic_linf_um`` the mean output's L∞: with
+``--amax 3`` this says whether the first try's runs outside μ are its systematic error or the run-to-run scatter.
+
 ``--secant-gain SIGMA`` (gauss_newton, tried and not kept: docs/results/settings_history.md): from the second update
 on, the Gauss-Newton step goes through diag(g) J instead of J, g the machine's local gain on the models' predicted
 change between the last two trials, g = (G(m p) + λ²) / (G(p²) + λ²) per axis and sample (p = γ(r_k) − γ(r_{k−1}),
 m = y_k − y_{k−1}, G a Gaussian smoothing of SIGMA samples, λ = ``--secant-lambda-um``), clipped to [0.25, 2].
+
+``--step-schedule B1,B2,...`` (gauss_newton, tried and not kept: docs/results/refine.md): update k takes the step
+B_k (the last one from then on) instead of ``[ilc] step``, e.g. 1, 1/2, 1/3, which with an exact model averages
+the trials' noise. ``--start-memory-s S`` (tried and not kept): in the S seconds after each axis starts from rest
+(its target slower than 1 mm/s before), blended in over 10 ms, the correction averages every trial so far (memory
+0) instead of the latest one, since the run-to-run variation is largest there.
 
 Updates (``--update``): ``gauss_newton`` and ``stage2`` (``--method ann`` with that ``[ilc] update``) and ``lti``.
 Options change refine.toml's ``[ilc]`` / ``[lti]`` (``--step``, ``--lowpass``, ``--ilc KEY=VALUE``) and stage 2's
@@ -62,11 +79,12 @@ from precomp.optimize.pipeline import optimize_contour
 from precomp.optimize.problem import ContourProblem
 from precomp.optimize.settings import default_settings
 from precomp.optimize.stage2 import predict
-from precomp.trajectory import Trajectory
+from precomp.trajectory import Trajectory, baseline
 from precomp.workflows import refine as wf
 
 KINDS = {"update": str, "target": str, "memory": int, "lowpass_order": int}
 SECANT_CLIP = (0.25, 2.0)
+START_REST_M_S = 1e-3  # --start-memory-s: an axis slower than this rests (stage 2's start_rest_m_s)
 
 
 def secant_gains(models: Any, refs: list[np.ndarray], outs: list[np.ndarray], sigma: float, lam_m: float) -> Any:
@@ -103,6 +121,46 @@ def with_secant_gain(ilc: Any, sigma: float, lam_m: float) -> None:
         return gains[0][:, a : a + 1] * J
 
     ilc.update, ilc_mod.dense_jacobian = update, jacobian
+
+
+def with_step_schedule(ilc: Any, steps: list[float]) -> None:
+    """Patch ``ilc`` (an AnnILC) so that update k takes ``steps[k − 1]`` (the last one after the list's end)."""
+    plain_update = ilc.update
+
+    def update(references: Any, measured: Any, progress: Any = None) -> Any:
+        ilc.settings = ilc.settings.with_ilc(step=steps[min(len(references), len(steps)) - 1])
+        return plain_update(references, measured, progress)
+
+    ilc.update = update
+
+
+def start_windows(target_m: np.ndarray, rate_hz: float, window_s: float) -> np.ndarray:
+    """(N, 2) weights in [0, 1]: one in the ``window_s`` after each axis of ``target_m`` starts from rest (and 10 ms
+    before), blurred over 10 ms."""
+    from scipy.ndimage import gaussian_filter1d
+
+    rest = np.abs(np.gradient(target_m, axis=0) * rate_hz) < START_REST_M_S
+    w = np.zeros(target_m.shape)
+    for a in range(target_m.shape[1]):
+        for k in np.flatnonzero(rest[:-1, a] & ~rest[1:, a]) + 1:
+            w[max(0, k - int(0.01 * rate_hz)) : k + int(window_s * rate_hz), a] = 1.0
+        w[:, a] = np.clip(2.0 * gaussian_filter1d(w[:, a], 0.01 * rate_hz), 0.0, 1.0)
+    return w
+
+
+def with_start_memory(ilc: Any, window_s: float) -> None:
+    """Patch ``ilc`` (an AnnILC) so that its correction averages every trial in :func:`start_windows`, the latest
+    one elsewhere (``--start-memory-s``)."""
+    from precomp.optimize.ilc import mean_residual
+
+    w = start_windows(ilc.start.target, ilc.problem.rate_hz, window_s)
+
+    def bias(references: Any, measured: Any) -> np.ndarray:
+        latest = mean_residual(references[-1:], measured[-1:], ilc.models)
+        every = mean_residual(references, measured, ilc.models)
+        return ilc.q(latest + w * (every - latest))
+
+    ilc.bias = bias
 
 
 def _um(m: ContourMetrics) -> list[float]:
@@ -169,6 +227,14 @@ def _setup(args: argparse.Namespace) -> SimpleNamespace:
             raise SystemExit("ilc_study.py: error: --secant-gain needs --update gauss_newton and [ilc] target time_law")
         with_secant_gain(ilc, args.secant_gain, args.secant_lambda_um * 1e-6)
         wf.updater = lambda *a, **k: ilc  # loop: refine's updater, made with the same arguments, is this one
+    if args.step_schedule or args.start_memory_s:
+        if method != "ann" or settings.ilc.update != "gauss_newton":
+            raise SystemExit("ilc_study.py: error: --step-schedule and --start-memory-s need --update gauss_newton")
+        if args.step_schedule:
+            with_step_schedule(ilc, [float(b) for b in args.step_schedule.split(",")])
+        if args.start_memory_s:
+            with_start_memory(ilc, args.start_memory_s)
+        wf.updater = lambda *a, **k: ilc
     return SimpleNamespace(machine=machine, models=models, part=part.name, problem=problem, r0=r0, stage2=s2,
                            optimizer=optimizer, settings=settings, method=method, ilc=ilc)  # fmt: skip
 
@@ -257,6 +323,40 @@ def repeat(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     return {"seed": args.seed, "trials": trials}
 
 
+def ideal(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
+    """Each floor run of r_0 without its systematic error against issue 20's L2 and L∞ thresholds, where its worst
+    sample is, and the same runs as measured (systematic error included) against the tolerance."""
+    contour, rate = s.problem.contour, s.problem.rate_hz
+    seeds = wf.floor_seeds(s.settings, args.seeds)
+    outs = _runs(s.machine, s.r0, rate, seeds)
+    mean = outs.mean(axis=0)
+    on = contour.at(closest(mean, contour).progress_m)
+    perfect = [on + (y - mean) for y in outs]
+    each = [l1_l2_linf(y, contour) for y in perfect]
+    fl_l2 = float(np.mean([m.l2_m for m in each]))
+    same_time = baseline(contour, Trajectory(s.r0, rate_hz=rate).duration_s, rate)
+    base = l1_l2_linf(s.machine.run(same_time, seed=0).measured, contour)
+    l2_max, linf_max, tol = 1.3 * fl_l2, 0.15 * base.linf_m, s.problem.tol_m
+    scatter = outs.std(axis=0).max(axis=1)  # per sample, the larger axis's run-to-run std
+    runs = []
+    for seed, m, y, measured in zip(seeds, each, perfect, outs, strict=True):
+        worst = int(np.argmax(deviation(y, contour)))
+        runs.append({"seed": seed, "l2_um": round(m.l2_m * 1e6, 3), "linf_um": round(m.linf_m * 1e6, 3),
+                     "linf_t_s": round(worst / rate, 4), "scatter_um": round(float(scatter[worst]) * 1e6, 2),
+                     "meets_l2": m.l2_m <= l2_max,
+                     "meets_linf": m.linf_m <= linf_max,
+                     "measured_linf_um": round(float(np.max(deviation(measured, contour))) * 1e6, 3)})  # fmt: skip
+    n = len(runs)
+    return {
+        "floor_l2_um": round(fl_l2 * 1e6, 3), "baseline_linf_um": round(base.linf_m * 1e6, 3),
+        "l2_max_um": round(l2_max * 1e6, 3), "linf_max_um": round(linf_max * 1e6, 3), "runs": runs,
+        "share_meeting": {"l2": sum(r["meets_l2"] for r in runs) / n, "linf": sum(r["meets_linf"] for r in runs) / n,
+                          "both": sum(r["meets_l2"] and r["meets_linf"] for r in runs) / n},
+        "systematic_linf_um": round(float(np.max(deviation(mean, contour))) * 1e6, 3),
+        "measured_share_within_tolerance": sum(r["measured_linf_um"] <= tol * 1e6 for r in runs) / n,
+    }  # fmt: skip
+
+
 def dither(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     """Odd and even parts of the response to ± 1 µm band-limited changes of r_0, per machine and band."""
     from precomp.machine import load_machine
@@ -285,10 +385,10 @@ def dither(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     """Parse, run the study, print JSON."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=["transfer", "loop", "response", "dither", "repeat"])
+    p.add_argument("what", choices=["transfer", "loop", "response", "dither", "repeat", "ideal"])
     p.add_argument("part")
     p.add_argument("--amax", type=float, required=True)
-    p.add_argument("--seeds", type=int, default=10, help="seeds per mean output (transfer) / final check (loop)")
+    p.add_argument("--seeds", type=int, default=10, help="seeds: transfer mean output, loop final check, ideal floor")
     p.add_argument("--rounds", type=int, default=1, help="transfer: updates")
     p.add_argument("--trials", type=int, default=3, help="loop: as precomp refine --trials; repeat: updates")
     p.add_argument("--seed", type=int, default=0, help="loop: as precomp refine --seed; repeat: every run's")
@@ -308,13 +408,22 @@ def main(argv: list[str] | None = None) -> int:
         help="gauss_newton: the step through the trials' secant gain, smoothed over SIGMA samples",
     )
     p.add_argument("--secant-lambda-um", type=float, default=1.0, help="--secant-gain: its shrinkage to 1, µm")
+    p.add_argument("--step-schedule", metavar="B1,B2,...", help="gauss_newton: update k's step B_k")
+    p.add_argument("--start-memory-s", type=float, default=0.0, help="gauss_newton: memory 0 after axis starts, s")
     p.add_argument("--models", help="the models' folder (default: the shipped models)")
     p.add_argument("--machine", help="a machine preset or file (default: the models' machine)")
     p.add_argument("--compare-machine", metavar="FILE", help="dither: a second machine file, run the same way")
     p.add_argument("--cache", default="/tmp/precomp_ilc_study", help="folder of the cached first tries")
     args = p.parse_args(argv)
     s = _setup(args)
-    studies = {"transfer": transfer, "loop": loop, "response": response, "dither": dither, "repeat": repeat}
+    studies = {
+        "transfer": transfer,
+        "loop": loop,
+        "response": response,
+        "dither": dither,
+        "repeat": repeat,
+        "ideal": ideal,
+    }
     body = studies[args.what](args, s)
     print(json.dumps({**_header(args, s), **body}))
     return 0
