@@ -341,14 +341,17 @@ def assemble(
     contours: Sequence[int] | None = None,
     settings: JobSettings | None = None,
     check: bool = True,
+    start_m: Any = None,
 ) -> Program:
     """The program of ``references`` (one per contour, in the order they are traced) joined by travel moves.
 
     Moves run from each reference's last sample to the next one's first, at ``v_max_m_s`` / ``a_max_m_s2`` per
     axis and the jerk ``j_max_m_s3`` (m/s³; None: a_max / ``jerk_time_s``), then the stage rests ``dwell_s`` (s;
-    default ``job.toml [dwell]``) before the next contour. ``contours``: the part's index of each reference
-    (default 0, 1, …). All references share ``rate_hz`` (default theirs). With ``check`` (default) the whole
-    program must pass ``limits`` at every sample: :class:`LimitViolation` names the segment and the excess.
+    default ``job.toml [dwell]``) before the next contour. ``start_m`` (m, one per axis): where the program starts,
+    at rest; a move and a dwell then lead to the first contour too (default: it starts at the first contour).
+    ``contours``: the part's index of each reference (default 0, 1, …). All references share ``rate_hz`` (default
+    theirs). With ``check`` (default) the whole program must pass ``limits`` at every sample:
+    :class:`LimitViolation` names the segment and the excess.
     """
     if not references:
         raise PrecompError("program: no contour to trace")
@@ -370,8 +373,9 @@ def assemble(
     pieces: list[np.ndarray] = []
     segments: list[Segment] = []
     for i, (k, ref) in enumerate(zip(index, references, strict=True)):
-        if i:
-            move = travel_move(pieces[-1][-1], ref.r[0], v, a, j, rate, cfg.moves.limit_margin)
+        came_from = pieces[-1][-1] if i else start_m
+        if came_from is not None:
+            move = travel_move(came_from, ref.r[0], v, a, j, rate, cfg.moves.limit_margin)
             if move.shape[0] > 1:  # up to the last sample before it arrives
                 _append(pieces, segments, move[:-1], "move", k)
             # the arrival and the dwell: at least one sample at rest before the contour

@@ -53,6 +53,9 @@ the trials' noise. ``--start-memory-s S`` (tried and not kept): in the S seconds
 (its target slower than 1 mm/s before), blended in over 10 ms, the correction averages every trial so far (memory
 0) instead of the latest one, since the run-to-run variation is largest there.
 
+Every run is played as ``precomp refine`` plays it, its approach first (``refine.toml [approach]``;
+``--approach-m 0``: from rest at the contour's start, as before stop 30).
+
 Updates (``--update``): ``gauss_newton`` and ``stage2`` (``--method ann`` with that ``[ilc] update``) and ``lti``.
 Options change refine.toml's ``[ilc]`` / ``[lti]`` (``--step``, ``--lowpass``, ``--ilc KEY=VALUE``) and stage 2's
 settings for ``stage2`` (``--solver``, ``--aim-band``, ``--smooth``, ``--max-iter``). Seeded and deterministic;
@@ -171,8 +174,12 @@ def _rms_um(v: np.ndarray) -> float:
     return round(float(np.sqrt(np.mean(v**2))) * 1e6, 3)
 
 
-def _runs(machine: Any, r: np.ndarray, rate: float, seeds: list[int]) -> np.ndarray:
-    return np.stack([machine.run(Trajectory(r, rate_hz=rate), seed=s).measured for s in seeds])
+def _runs(s: SimpleNamespace, r: np.ndarray, seeds: list[int], machine: Any = None) -> np.ndarray:
+    """The contour's output (seeds × N × axes, m) of ``r`` played as precomp refine plays it (its approach first)
+    on ``machine`` (default the study's)."""
+    machine = machine or s.machine
+    program = s.approach.program(Trajectory(r, rate_hz=s.problem.rate_hz), machine.limits, check=False)
+    return np.stack([wf.play(machine, program, seed) for seed in seeds])
 
 
 def _band_change(rng: np.random.Generator, n: int, band_hz: tuple[float, float], rate: float) -> np.ndarray:
@@ -219,8 +226,11 @@ def _setup(args: argparse.Namespace) -> SimpleNamespace:
         settings = settings.with_lti(**changes) if changes else settings
     else:
         settings = settings.with_ilc(**{**changes, "update": args.update})
+    if args.approach_m is not None:
+        settings = settings.with_approach(distance_m=args.approach_m)
     method = "lti" if args.update == "lti" else "ann"
     start = wf.stage2_start(problem, models, optimizer, r0.shape[0])
+    approach = wf.Approach.for_problem(problem, start.target, settings.approach)
     ilc = wf.updater(method, problem, models, start, settings, optimizer)
     if args.secant_gain:
         if method != "ann" or settings.ilc.update != "gauss_newton" or settings.ilc.target != "time_law":
@@ -236,7 +246,8 @@ def _setup(args: argparse.Namespace) -> SimpleNamespace:
             with_start_memory(ilc, args.start_memory_s)
         wf.updater = lambda *a, **k: ilc
     return SimpleNamespace(machine=machine, models=models, part=part.name, problem=problem, r0=r0, stage2=s2,
-                           optimizer=optimizer, settings=settings, method=method, ilc=ilc)  # fmt: skip
+                           optimizer=optimizer, settings=settings, method=method, ilc=ilc,
+                           approach=approach)  # fmt: skip
 
 
 def _header(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
@@ -248,8 +259,8 @@ def _header(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
 
 def transfer(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     """Updates from nearly noise-free mean outputs: predicted against measured systematic error."""
-    contour, rate = s.problem.contour, s.problem.rate_hz
-    outs = _runs(s.machine, s.r0, rate, list(range(1000, 1000 + args.seeds)))
+    contour = s.problem.contour
+    outs = _runs(s, s.r0, list(range(1000, 1000 + args.seeds)))
     predicted0 = _um(l1_l2_linf(predict(s.models.sequence_models, s.r0), contour))
     rounds: list[dict[str, Any]] = [{"round": 0, **_stats(outs, contour), "ann_predicted": predicted0}]
     refs, means = [s.r0], [outs.mean(axis=0)]
@@ -257,7 +268,7 @@ def transfer(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
         t0 = time.perf_counter()
         step = s.ilc.update(refs, means)
         secs = time.perf_counter() - t0
-        outs = _runs(s.machine, step.r, rate, list(range(1000 + 1000 * k, 1000 + 1000 * k + args.seeds)))
+        outs = _runs(s, step.r, list(range(1000 + 1000 * k, 1000 + 1000 * k + args.seeds)))
         y = outs.mean(axis=0)
         d_meas, d_pred = y - means[-1], step.predicted - means[-1]
         rounds.append({
@@ -280,7 +291,7 @@ def loop(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     res = wf.refine(s.problem, s.machine, s.models, args.trials, s.method, args.seed, s.settings, s.optimizer,
                     part=s.part)  # fmt: skip
     out = res.to_json()
-    outs = _runs(s.machine, res.final_reference.r, s.problem.rate_hz, list(range(5000, 5000 + args.seeds)))
+    outs = _runs(s, res.final_reference.r, list(range(5000, 5000 + args.seeds)))
     out["final_on_seeds"] = _stats(outs, s.problem.contour)
     keys = ("trial", "alpha", "note", "update_s", "predicted_next")
     out["details"] = [{k: t[k] for k in keys} for t in res.details()["trials"]]
@@ -291,12 +302,12 @@ def response(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     """The machine's response to 1 µm band-limited changes of r_0 (same seed) against the models' predictions."""
     rate, n, anns = s.problem.rate_hz, s.r0.shape[0], s.models.sequence_models
     G = lifted_response(s.models.lti, n, rate)
-    y0, g0 = _runs(s.machine, s.r0, rate, [1])[0], predict(anns, s.r0)
+    y0, g0 = _runs(s, s.r0, [1])[0], predict(anns, s.r0)
     rng = np.random.default_rng(5)
     bands = []
     for lo, hi in ((0.3, 3.0), (3.0, 10.0), (10.0, 20.0), (20.0, 40.0), (40.0, 80.0)):
         p = _band_change(rng, n, (lo, hi), rate)
-        dy = _runs(s.machine, s.r0 + p, rate, [1])[0] - y0
+        dy = _runs(s, s.r0 + p, [1])[0] - y0
         dg = predict(anns, s.r0 + p) - g0
         dl = (G @ p.T.reshape(-1)).reshape(2, -1).T
         bands.append({"band_hz": [lo, hi], "measured_um": _rms_um(dy), "ann_um": _rms_um(dg),
@@ -311,7 +322,7 @@ def repeat(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     speed = path_speed(s.ilc.start.target, rate)
     refs, outs, trials = [s.r0], [], []
     for k in range(1, args.trials + 2):
-        outs.append(_runs(s.machine, refs[-1], rate, [args.seed])[0])
+        outs.append(_runs(s, refs[-1], [args.seed])[0])
         dev = deviation(outs[-1], s.problem.contour)
         worst = int(np.argmax(dev))
         where = {"sample": worst, "target_speed_mm_s": round(float(speed[worst]) * 1e3, 1)}
@@ -328,14 +339,14 @@ def ideal(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     sample is, and the same runs as measured (systematic error included) against the tolerance."""
     contour, rate = s.problem.contour, s.problem.rate_hz
     seeds = wf.floor_seeds(s.settings, args.seeds)
-    outs = _runs(s.machine, s.r0, rate, seeds)
+    outs = _runs(s, s.r0, seeds)
     mean = outs.mean(axis=0)
     on = contour.at(closest(mean, contour).progress_m)
     perfect = [on + (y - mean) for y in outs]
     each = [l1_l2_linf(y, contour) for y in perfect]
     fl_l2 = float(np.mean([m.l2_m for m in each]))
     same_time = baseline(contour, Trajectory(s.r0, rate_hz=rate).duration_s, rate)
-    base = l1_l2_linf(s.machine.run(same_time, seed=0).measured, contour)
+    base = l1_l2_linf(_runs(s, same_time.r, [0])[0], contour)
     l2_max, linf_max, tol = 1.3 * fl_l2, 0.15 * base.linf_m, s.problem.tol_m
     scatter = outs.std(axis=0).max(axis=1)  # per sample, the larger axis's run-to-run std
     runs = []
@@ -365,14 +376,14 @@ def dither(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     machines = [s.machine] + ([load_machine(args.compare_machine)] if args.compare_machine else [])
     out = []
     for machine in machines:
-        y0 = _runs(machine, s.r0, rate, [1])[0]
+        y0 = _runs(s, s.r0, [1], machine)[0]
         rng = np.random.default_rng(3)
         for lo, hi in ((3.0, 10.0), (10.0, 40.0), (40.0, 80.0), (80.0, 150.0)):
             p = _band_change(rng, n, (lo, hi), rate)
-            up, down = (_runs(machine, s.r0 + sign * p, rate, [1])[0] - y0 for sign in (1.0, -1.0))
+            up, down = (_runs(s, s.r0 + sign * p, [1], machine)[0] - y0 for sign in (1.0, -1.0))
             out.append({"machine": machine.name, "band_hz": [lo, hi], "odd_per_um": _rms_um(0.5 * (up - down)),
                         "even_per_um": _rms_um(0.5 * (up + down))})  # fmt: skip
-    outs = _runs(s.machine, s.r0, rate, list(range(1000, 1010)))
+    outs = _runs(s, s.r0, list(range(1000, 1010)))
     power = np.abs(np.fft.rfft(outs - outs.mean(axis=0), axis=1)) ** 2
     freq = np.fft.rfftfreq(n, 1.0 / rate)
     edges = (0.0, 3.0, 10.0, 30.0, 60.0, 0.5 * rate)
@@ -410,6 +421,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--secant-lambda-um", type=float, default=1.0, help="--secant-gain: its shrinkage to 1, µm")
     p.add_argument("--step-schedule", metavar="B1,B2,...", help="gauss_newton: update k's step B_k")
     p.add_argument("--start-memory-s", type=float, default=0.0, help="gauss_newton: memory 0 after axis starts, s")
+    p.add_argument("--approach-m", type=float, help="refine.toml [approach] distance_m (0: every run from rest)")
     p.add_argument("--models", help="the models' folder (default: the shipped models)")
     p.add_argument("--machine", help="a machine preset or file (default: the models' machine)")
     p.add_argument("--compare-machine", metavar="FILE", help="dither: a second machine file, run the same way")

@@ -144,6 +144,20 @@ def test_a_one_contour_part_is_a_program_without_moves():
     assert program.moves_s == pytest.approx(0.0, abs=1e-12) and program.tool.all()
 
 
+def test_a_program_may_start_elsewhere_and_move_to_its_first_contour():
+    ref = circle_reference((0.0, 0.0), 0.004)
+    start = ref.r[0] + np.array([-0.0005, 0.0005])
+    program = assemble([ref], LIMITS, 1.5, 1.0, dwell_s=0.05, start_m=start)
+    move, dwell, contour = program.segments
+    assert [s.kind for s in program.segments] == ["move", "dwell", "contour"] and program.contours == [0]
+    assert np.array_equal(program.trajectory.r[0], start) and np.array_equal(
+        program.trajectory.r[contour.start :], ref.r
+    )
+    assert dwell.n == 1 + round(0.05 * RATE) and np.all(program.trajectory.r[dwell.start : dwell.stop] == ref.r[0])
+    assert not program.tool[: contour.start].any() and check_limits(program.trajectory, LIMITS) == []
+    assert [s.kind for s in assemble([ref], LIMITS, 1.5, 1.0, start_m=ref.r[0]).segments] == ["dwell", "contour"]
+
+
 def test_coincident_contour_ends_get_one_sample_at_rest_between_them():
     lap = circle_reference((0.0, 0.0), 0.004)
     ref = Trajectory(np.vstack([lap.r[:-1], lap.r[:1]]), rate_hz=RATE)  # ends exactly where it starts

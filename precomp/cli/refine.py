@@ -13,7 +13,7 @@ from precomp.geometry import load_part
 from precomp.ident.bundle import ModelBundle
 from precomp.optimize.ilc import METHODS
 from precomp.optimize.problem import ContourProblem
-from precomp.trajectory import save
+from precomp.trajectory import Limits
 from precomp.workflows.refine import RefineResult, next_reference, refine, start_external, times_floor
 
 
@@ -39,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the baseline and trial 1; trial k: seed + k - 1")
     p.add_argument("--contour", type=int, default=0, metavar="K", help="which contour, 0-based (default 0)")
     check.add_origin_option(p)
-    p.add_argument("-o", "--output", metavar="FINAL.csv|.npz", help="where to write the final reference")
+    p.add_argument("-o", "--output", metavar="FINAL.csv|.npz", help="where to write the final program (approach first)")
     p.add_argument("--json", action="store_true", help="print one JSON object with the results")
     p.add_argument("--plot", metavar="FILE.png", help="draw the error against the trial, with the floor")
     p.add_argument("--state", metavar="DIR", help="external machine: the loop's folder (writes DIR/next.csv)")
@@ -71,7 +71,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
         if progress is not None:
             progress.close()
     if args.output:
-        save(result.final_reference.with_meta(refine=result.details()), args.output)
+        _write_final(result, args.output, machine.limits)
     if args.plot:
         from precomp.plots import plot_refinement  # matplotlib: only when asked
 
@@ -81,6 +81,17 @@ def cmd_refine(args: argparse.Namespace) -> int:
     else:
         _print_table(result, args.output)
     return 0
+
+
+def _write_final(result: RefineResult, path: str, limits: Limits) -> None:
+    """The final reference as it was played, its approach first: a program file whose tool flag is on for the
+    contour (so that ``precomp evaluate`` of its run measures the contour alone), with the refinement's record."""
+    from precomp.export import write_program
+    from precomp.job import Program
+
+    played = result.final_program
+    meta = {**result.final_reference.meta, "refine": result.details()}
+    write_program(Program(played.trajectory.with_meta(**meta), played.tool, played.segments), path, limits)
 
 
 def _external(args: argparse.Namespace, problem, machine, models, progress, name: str) -> int:  # noqa: ANN001

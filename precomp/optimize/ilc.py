@@ -91,6 +91,15 @@ class TrialSettings:
 
 
 @dataclass(frozen=True)
+class ApproachSettings:
+    """``[approach]``: how far before the contour's start every run begins (m; 0: at the start, from rest), back
+    along each axis's first move, and the dwell at the start after the travel move that arrives there (s)."""
+
+    distance_m: float
+    dwell_s: float
+
+
+@dataclass(frozen=True)
 class FloorSettings:
     """``[floor]``: the seeds of the floor's runs (``seeds`` of them from ``first_seed``)."""
 
@@ -105,6 +114,7 @@ class RefineSettings:
     ilc: AnnILCSettings
     lti: LiftedILCSettings
     trials: TrialSettings
+    approach: ApproachSettings
     floor: FloorSettings
 
     @classmethod
@@ -132,12 +142,20 @@ class RefineSettings:
             raise PrecompError(f"refine.toml [ilc]: memory must be >= 0 (0: every trial), got {self.ilc.memory}")
         if not (self.lti.weight_input >= 0 and self.ilc.weight_input >= 0):
             raise PrecompError("refine.toml: [ilc] and [lti] weight_input must be >= 0")
+        if not (self.approach.distance_m >= 0 and self.approach.dwell_s >= 0):
+            raise PrecompError("refine.toml [approach]: distance_m and dwell_s must be >= 0 (distance 0: off)")
         if self.trials.max_backtracks < 0 or self.floor.seeds < 2 or self.floor.first_seed < 0:
             raise PrecompError("refine.toml: need [trials] max_backtracks >= 0, [floor] seeds >= 2, first_seed >= 0")
 
     def with_ilc(self, **changes: Any) -> RefineSettings:
         """A validated copy with ``[ilc]`` keys changed."""
         out = _config.replace(self, "refine", ilc=_config.replace(self.ilc, "refine [ilc]", **changes))
+        out.validate()
+        return out
+
+    def with_approach(self, **changes: Any) -> RefineSettings:
+        """A validated copy with ``[approach]`` keys changed."""
+        out = _config.replace(self, "refine", approach=_config.replace(self.approach, "refine [approach]", **changes))
         out.validate()
         return out
 

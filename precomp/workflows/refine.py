@@ -5,7 +5,9 @@
 then plays K trials, updating the reference after each (:mod:`precomp.optimize.ilc`), and plays the last reference
 once more on a fresh seed. Seeds: the baseline and trial 1 run with ``seed0`` (as ``precomp optimize --run
 --seed``), trial k with ``seed0 + k − 1``, the final run with ``seed0 + K``; the floor with ``refine.toml [floor]``'s
-own seeds. Trial k plays r_{k−1}; r_0 is the first try.
+own seeds. Trial k plays r_{k−1}; r_0 is the first try. Every run is played as an :class:`Approach` program
+(``refine.toml [approach]``): a travel move to the contour's start from a little way back along each axis's first
+move and a dwell, then the reference; what is measured is the contour's samples.
 
 :func:`floor`: the contour error that run-to-run variation alone leaves for a reference. The reference is run with
 S seeds; each run's output minus the mean output is that run's variation, which is added to the mean output's
@@ -34,15 +36,24 @@ from precomp._files import atomic_write, write_json
 from precomp.errors import PrecompError
 from precomp.geometry import Contour
 from precomp.ident.bundle import ModelBundle
+from precomp.job import Program, assemble, assert_program_within_limits
 from precomp.logs import Run, log_config, read_run
 from precomp.metrics import ContourMetrics, closest, l1_l2_linf
-from precomp.optimize.ilc import METHODS, AnnILC, LiftedILC, RefineSettings, Update, refine_settings
+from precomp.optimize.ilc import (
+    METHODS,
+    AnnILC,
+    ApproachSettings,
+    LiftedILC,
+    RefineSettings,
+    Update,
+    refine_settings,
+)
 from precomp.optimize.pipeline import ContourResult, optimize_contour
 from precomp.optimize.problem import ContourProblem
 from precomp.optimize.settings import OptimizerSettings, default_settings
 from precomp.optimize.stage1 import Stage1Error, solve_stage1
 from precomp.optimize.stage2 import Stage2Start
-from precomp.trajectory import Trajectory, assert_within_limits, baseline, check_limits
+from precomp.trajectory import Limits, Trajectory, baseline, check_limits
 from precomp.trajectory import load as load_trajectory
 from precomp.trajectory import save as save_trajectory
 
@@ -53,12 +64,18 @@ STATE_FORMAT = "precomp.refine/1"
 # --------------------------------------------------------------------------- the floor
 
 
-def floor(machine: Any, reference: Trajectory, contour: Contour, seeds: Sequence[int]) -> ContourMetrics:
+def floor(machine: Any, reference: Trajectory | Program, contour: Contour, seeds: Sequence[int]) -> ContourMetrics:
     """The run-to-run floor of ``reference`` on ``machine`` (m): L1 / L2 / L∞ of each seed's output minus the mean
-    output, put back on the mean output's nearest contour point, averaged over ``seeds`` (at least 2)."""
+    output, put back on the mean output's nearest contour point, averaged over ``seeds`` (at least 2). A
+    :class:`~precomp.job.Program` is played whole and measured on its contour's samples."""
     if len(seeds) < 2:
         raise PrecompError(f"floor: need at least 2 seeds, got {len(seeds)}")
-    outputs = np.stack([machine.run(reference, seed=int(s)).measured for s in seeds])
+    if isinstance(reference, Program):
+        outputs = np.stack([play(machine, reference, int(s)) for s in seeds])
+        traced = reference.piece(reference.contour_segments[0])
+    else:
+        outputs = np.stack([machine.run(reference, seed=int(s)).measured for s in seeds])
+        traced = reference
     mean = outputs.mean(axis=0)
     on_contour = contour.at(closest(mean, contour).progress_m)
     each = [l1_l2_linf(on_contour + (y - mean), contour) for y in outputs]
@@ -66,7 +83,7 @@ def floor(machine: Any, reference: Trajectory, contour: Contour, seeds: Sequence
         l1_m=float(np.mean([m.l1_m for m in each])),
         l2_m=float(np.mean([m.l2_m for m in each])),
         linf_m=float(np.mean([m.linf_m for m in each])),
-        time_s=reference.duration_s,
+        time_s=traced.duration_s,
     )
 
 
@@ -74,6 +91,83 @@ def floor_seeds(settings: RefineSettings | None = None, count: int | None = None
     """The floor's seeds: ``count`` (default ``[floor] seeds``) from ``[floor] first_seed``."""
     cfg = (settings or refine_settings()).floor
     return list(range(cfg.first_seed, cfg.first_seed + (cfg.seeds if count is None else count)))
+
+
+# --------------------------------------------------------------------------- the approach
+
+# An axis first moves where its target leaves the start by more than this, m (ten encoder counts: above any
+# rounding, below any feature of a part).
+FIRST_MOVE_M = 1e-6
+
+
+def first_move_direction(target_m: np.ndarray) -> tuple[float, ...]:
+    """Per axis −1, 0 or +1: the sign of the target's (N × axes, m) first move away from its first sample by more
+    than :data:`FIRST_MOVE_M`; 0 for an axis that never moves so far."""
+    away = np.abs(target_m - target_m[0]) > FIRST_MOVE_M
+    out = []
+    for a in range(target_m.shape[1]):
+        moved = np.flatnonzero(away[:, a])
+        out.append(float(np.sign(target_m[moved[0], a] - target_m[0, a])) if moved.size else 0.0)
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class Approach:
+    """How each run of a refinement is played: a program that starts ``distance_m`` (m) back along ``direction``
+    (per axis −1, 0 or +1, the axis's first move) from the reference's first sample, comes to it by a travel move
+    at ``v_max_m_s`` / ``a_max_m_s2`` (the part's) and dwells ``dwell_s`` (s) there, then plays the reference.
+    Why: arriving that way loads each axis's friction the way it starts, where a start from rest scatters from
+    run to run (refine.toml [approach]). ``distance_m`` 0 (or no axis that moves) plays the reference alone."""
+
+    distance_m: float
+    dwell_s: float
+    direction: tuple[float, ...]
+    v_max_m_s: float
+    a_max_m_s2: float
+
+    @classmethod
+    def for_problem(cls, problem: ContourProblem, target_m: np.ndarray, settings: ApproachSettings) -> Approach:
+        """The approach to ``problem``'s contour, whose stage-2 target is ``target_m`` (N × axes, m)."""
+        return cls(settings.distance_m, settings.dwell_s, first_move_direction(target_m), problem.v_max_scalar,
+                   problem.a_max_scalar)  # fmt: skip
+
+    def program(self, reference: Trajectory, limits: Limits, check: bool = True) -> Program:
+        """``reference`` as played; with ``check`` it must pass ``limits`` at every sample, approach included
+        (:class:`~precomp.errors.LimitViolation` names where and by how much)."""
+        start = None
+        if self.distance_m > 0 and any(self.direction):
+            start = reference.r[0] - np.asarray(self.direction) * self.distance_m
+        program = assemble([reference], limits, self.v_max_m_s, self.a_max_m_s2, dwell_s=self.dwell_s,
+                           check=False, start_m=start)  # fmt: skip
+        if check:
+            assert_program_within_limits(program, limits)
+        return program
+
+    def to_json(self) -> dict[str, Any]:
+        """The state file's ``approach``."""
+        return {"distance_m": self.distance_m, "dwell_s": self.dwell_s, "direction": list(self.direction),
+                "v_max_m_s": self.v_max_m_s, "a_max_m_s2": self.a_max_m_s2}  # fmt: skip
+
+    @classmethod
+    def from_json(cls, item: dict[str, Any] | None) -> Approach:
+        """The approach of a state file (a state written before approaches existed: none)."""
+        if item is None:
+            return cls(0.0, 0.0, (), 1.0, 1.0)
+        return cls(float(item["distance_m"]), float(item["dwell_s"]), tuple(float(d) for d in item["direction"]),
+                   float(item["v_max_m_s"]), float(item["a_max_m_s2"]))  # fmt: skip
+
+
+def contour_samples(program: Program, samples: np.ndarray) -> np.ndarray:
+    """The rows of ``samples`` (one per sample of ``program``) that belong to its (one) contour."""
+    segment = program.contour_segments[0]
+    if samples.shape[0] != program.trajectory.n:
+        raise PrecompError(f"refine: {samples.shape[0]} samples for a program of {program.trajectory.n}")
+    return samples[segment.start : segment.stop]
+
+
+def play(machine: Any, program: Program, seed: int) -> np.ndarray:
+    """Run ``program`` on ``machine`` with ``seed``; the output of its contour's samples (N × axes, m)."""
+    return contour_samples(program, machine.run(program.trajectory, seed=seed).measured)
 
 
 # --------------------------------------------------------------------------- results
@@ -103,7 +197,8 @@ class Trial:
 @dataclass
 class RefineResult:
     """A refined contour: the floor, the same-time baseline, each trial, the final run (the last reference on a
-    fresh seed) and the final reference. Metrics in m."""
+    fresh seed), the final reference and the final program (that reference with its :class:`Approach`, as played).
+    Metrics in m."""
 
     part: str
     contour: str
@@ -116,6 +211,7 @@ class RefineResult:
     final: ContourMetrics
     final_reference: Trajectory
     final_seed: int
+    final_program: Program
     notes: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
@@ -149,6 +245,7 @@ class RefineResult:
             "tol_um": self.tol_m * 1e6,
             "time_s": self.final_reference.duration_s,
             "final_seed": self.final_seed,
+            "approach_s": self.final_program.contour_segments[0].start / self.final_program.rate_hz,
             "trials": [
                 {
                     "trial": t.trial,
@@ -199,12 +296,11 @@ def updater(
 
 
 def _measure(
-    machine: Any, ref: Trajectory, contour: Contour, seed: int, checked: bool = True
+    machine: Any, ref: Trajectory, contour: Contour, seed: int, approach: Approach, checked: bool = True
 ) -> tuple[np.ndarray, ContourMetrics]:
-    """Run ``ref`` (within the machine's limits, unless ``checked`` is False) and measure its contour error."""
-    if checked:
-        assert_within_limits(ref, machine.limits)
-    out = machine.run(ref, seed=seed).measured
+    """Play ``ref`` with ``approach`` (within the machine's limits, unless ``checked`` is False) and measure the
+    contour's output: (output N × axes m, its contour error)."""
+    out = play(machine, approach.program(ref, machine.limits, check=checked), seed)
     return out, l1_l2_linf(Trajectory(out, rate_hz=ref.rate_hz), contour)
 
 
@@ -233,15 +329,17 @@ def refine(
     r0 = first.reference
     start = stage2_start(problem, models, optimizer, r0.n)
     ilc = updater(method, problem, models, start, settings, optimizer)
+    approach = Approach.for_problem(problem, start.target, settings.approach)
     say("measuring the floor and the baseline")
-    fl = floor(machine, r0, contour, floor_seeds(settings))
+    fl = floor(machine, approach.program(r0, machine.limits), contour, floor_seeds(settings))
     # the same-time baseline is played as it is, as by `precomp optimize --run`: its constant progress speed turns
     # sharp corners with more than the machine's acceleration, which the machine's setpoint limiter clips
-    _, base = _measure(machine, baseline(contour, r0.duration_s, rate), contour, seed0, checked=False)
+    same_time = baseline(contour, r0.duration_s, rate)
+    _, base = _measure(machine, same_time, contour, seed0, approach, checked=False)
     refs, outs, records = [r0.r.copy()], [], []
     for k in range(1, trials + 1):
         ref = Trajectory(refs[-1], rate_hz=rate, meta={**r0.meta, "method": f"precomp refine ({method})", "trial": k})
-        y, measured = _measure(machine, ref, contour, seed0 + k - 1)
+        y, measured = _measure(machine, ref, contour, seed0 + k - 1, approach)
         outs.append(y)
         say(f"trial {k}: measured L2 {measured.l2_m * 1e6:.2f} µm, L∞ {measured.linf_m * 1e6:.2f} µm; updating")
         t0 = time.perf_counter()
@@ -263,10 +361,10 @@ def refine(
         refs.append(step.r)
     final_ref = Trajectory(refs[-1], rate_hz=rate, meta={**r0.meta, "method": f"precomp refine ({method})",
                                                           "trials": trials})  # fmt: skip
-    _, final = _measure(machine, final_ref, contour, seed0 + trials)
+    _, final = _measure(machine, final_ref, contour, seed0 + trials, approach)
     return RefineResult(
         part, contour.name, method, problem.tol_m, fl, base, first, records, final, final_ref, seed0 + trials,
-        [first.message] if first.message != "ok" else [],
+        approach.program(final_ref, machine.limits), [first.message] if first.message != "ok" else [],
     )  # fmt: skip
 
 
@@ -280,10 +378,10 @@ def part_hash(contour: Contour) -> str:
 
 @dataclass
 class StateFolder:
-    """The external loop's folder: ``state.json`` (the problem, the machine, the trials so far), ``start.npz``
-    (stage 2's target and tangent angles), ``ref_NNN.npz`` (the reference of trial NNN, trial 1 the first try),
-    ``trial_NNN.mcap`` (that trial's imported log) and ``next.csv`` (``t_s,x_m,y_m``: the reference to play
-    next, a copy of the pending trial's)."""
+    """The external loop's folder: ``state.json`` (the problem, the machine, the approach, the trials so far),
+    ``start.npz`` (stage 2's target and tangent angles), ``ref_NNN.npz`` (the reference of trial NNN, trial 1 the
+    first try), ``trial_NNN.mcap`` (that trial's imported log) and ``next.csv`` (``t_s,x_m,y_m``: what to play
+    next, the pending trial's reference with its approach before it)."""
 
     path: Path
 
@@ -314,14 +412,15 @@ class StateFolder:
             raise PrecompError(f"{self.state_file}: not a {STATE_FORMAT} state")
         return state
 
-    def write_reference(self, k: int, ref: Trajectory) -> None:
-        """Trial k's reference as ``ref_kkk.npz`` and as ``next.csv``."""
+    def write_reference(self, k: int, ref: Trajectory, played: Trajectory) -> None:
+        """Trial k's reference as ``ref_kkk.npz``, and as it is played (its approach first) as ``next.csv``."""
         save_trajectory(ref, self.ref(k))
-        save_trajectory(ref, self.next_csv)
+        save_trajectory(played, self.next_csv)
 
 
 def _check_log(run: Run, written: Trajectory, state: dict[str, Any], path: Path, k: int) -> None:
-    """Refuse a log of another machine, or whose reference is not trial k's written reference (sample by sample)."""
+    """Refuse a log of another machine, or whose reference is not what trial k played (``written``, its approach
+    included), sample by sample."""
     digest = run.meta.get("preset_hash")
     if digest is not None and digest != state["machine_hash"]:
         raise PrecompError(
@@ -353,6 +452,7 @@ def start_external(
     optimizer: OptimizerSettings | None = None,
     progress: Progress | None = None,
     part: str = "",
+    settings: RefineSettings | None = None,
 ) -> Path:
     """Begin an external refinement in ``folder``: the first try as trial 1's reference; returns ``next.csv``."""
     sf = StateFolder(Path(folder))
@@ -366,7 +466,8 @@ def start_external(
     sf.path.mkdir(parents=True, exist_ok=True)
     with atomic_write(sf.path / "start.npz", "wb") as fh:
         np.savez(fh, target=start.target, alpha=start.alpha)
-    sf.write_reference(1, first.reference)
+    approach = Approach.for_problem(problem, start.target, (settings or refine_settings()).approach)
+    sf.write_reference(1, first.reference, approach.program(first.reference, machine.limits).trajectory)
     state = {
         "format": STATE_FORMAT,
         "part": part or problem.contour.name,
@@ -379,6 +480,7 @@ def start_external(
         "machine": machine.name,
         "machine_hash": machine.preset_hash,
         "models": str(models.folder),
+        "approach": approach.to_json(),
         "pending": 1,
         "trials": [],
     }
@@ -410,13 +512,15 @@ def next_reference(
     k = int(state["pending"])
     log_path = Path(trial_log)
     run = read_run(log_path)
-    written = load_trajectory(sf.ref(k))
-    _check_log(run, written, state, log_path, k)
+    approach = Approach.from_json(state.get("approach"))
+    written = [load_trajectory(sf.ref(j)) for j in range(1, k + 1)]
+    played = [approach.program(ref, machine.limits, check=False) for ref in written]
+    _check_log(run, played[-1].trajectory, state, log_path, k)
     if log_path.resolve() != sf.log(k).resolve():
         with atomic_write(sf.log(k), "wb") as fh:
             fh.write(log_path.read_bytes())
-    refs = [load_trajectory(sf.ref(j)).r for j in range(1, k + 1)]
-    outs = [read_run(sf.log(j)).measured for j in range(1, k + 1)]
+    refs = [ref.r for ref in written]
+    outs = [contour_samples(p, read_run(sf.log(j)).measured) for j, p in enumerate(played, start=1)]
     with np.load(sf.path / "start.npz") as z:
         start = Stage2Start(z["target"], refs[-1], z["alpha"])
     ilc = updater(
@@ -431,7 +535,7 @@ def next_reference(
     broken = check_limits(nxt, problem.limits)  # backtrack() guarantees none; a last check before writing
     if broken:
         raise PrecompError(f"refine: the next reference breaks the machine's limits ({broken[0].describe()})")
-    sf.write_reference(k + 1, nxt)
+    sf.write_reference(k + 1, nxt, approach.program(nxt, machine.limits).trajectory)
     state["trials"].append(record)
     state["pending"] = k + 1
     write_json(sf.state_file, state)

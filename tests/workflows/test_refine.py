@@ -13,13 +13,14 @@ import pytest
 
 from precomp.cli import main
 from precomp.cli._common import resolve_part
-from precomp.errors import PrecompError
+from precomp.errors import LimitViolation, PrecompError
+from precomp.export import read_program
 from precomp.geometry import load_part
 from precomp.ident.bundle import ModelBundle
 from precomp.logs import write_run
 from precomp.optimize.problem import ContourProblem
 from precomp.optimize.stage2 import Stage2Start
-from precomp.trajectory import baseline, check_limits
+from precomp.trajectory import Trajectory, baseline, check_limits
 from precomp.trajectory import load as load_trajectory
 from precomp.workflows import refine as wf
 
@@ -90,13 +91,52 @@ def test_refine_reports_the_issues_shape_and_keeps_the_limits(bundle, problem, m
     assert result.trials[1].measured.l2_m < result.trials[0].measured.l2_m  # the baseline is easy to improve
 
 
-def test_the_cli_prints_one_json_object(capsys, tmp_path) -> None:
+def test_the_cli_prints_one_json_object_and_writes_the_played_program(capsys, tmp_path) -> None:
     out = tmp_path / "final.npz"
     assert main(["refine", "letter_r", "--amax", "1", "--trials", "1", "--method", "lti", "--json", "--quiet",
                  "-o", str(out)]) == 0  # fmt: skip
     report = json.loads(capsys.readouterr().out)
     assert set(report) == {"floor", "baseline", "trials", "final"} and len(report["trials"]) == 1
-    assert load_trajectory(out).n == round(TIME_S * 400) + 1
+    program = read_program(out)
+    assert [s.kind for s in program.segments] == ["move", "dwell", "contour"]
+    assert program.contour_segments[0].n == round(TIME_S * 400) + 1 and program.trajectory.meta["refine"]["trials"]
+
+
+def test_each_run_approaches_the_start_along_each_axis_first_move(bundle, problem) -> None:
+    machine, _ = bundle
+    ref = baseline(problem.contour, TIME_S, problem.rate_hz)
+    direction = wf.first_move_direction(ref.r)
+    assert direction[1] == 1.0  # letter r starts up its stem
+    assert wf.first_move_direction(np.array([[0.0, 0.0], [0.0, 2e-7], [-3e-6, 5e-6]])) == (-1.0, 1.0)
+    approach = wf.Approach(0.0005, 0.05, direction, 1.5, 1.0)
+    program = approach.program(ref, machine.limits)
+    move, dwell, contour = program.segments
+    r = program.trajectory.r
+    assert np.allclose(r[0], ref.r[0] - np.array(direction) * 0.0005)
+    assert np.all(np.sign(np.diff(r[: dwell.start + 1], axis=0)) * np.array(direction) >= 0)  # never against it
+    assert dwell.n == 1 + round(0.05 * problem.rate_hz) and np.array_equal(r[contour.start :], ref.r)
+    assert check_limits(program.trajectory, machine.limits) == []
+
+    class Echo:  # a machine whose output is its reference: play() gives back the contour's samples
+        limits = machine.limits
+
+        def run(self, reference, seed=0):
+            return SimpleNamespace(measured=reference.r.copy())
+
+    assert np.array_equal(wf.play(Echo(), program, 0), ref.r)
+    assert wf.floor(Echo(), program, problem.contour, [0, 1]).time_s == pytest.approx(ref.duration_s)
+    off = wf.Approach(0.0, 0.05, direction, 1.5, 1.0).program(ref, machine.limits)
+    assert [s.kind for s in off.segments] == ["contour"]
+    assert wf.first_move_direction(np.zeros((10, 2))) == (0.0, 0.0)
+
+
+def test_an_approach_outside_the_workspace_is_refused_with_where_and_by_how_much(bundle, problem) -> None:
+    machine, _ = bundle
+    ref = baseline(problem.contour, TIME_S, problem.rate_hz)
+    edge = machine.limits.position_m[1, 0]  # the y axis's lower end
+    shifted = Trajectory(ref.r + np.array([0.0, edge + 0.0002 - ref.r[0, 1]]), rate_hz=ref.rate_hz)
+    with pytest.raises(LimitViolation, match="the move before contour 0: .*position"):
+        wf.Approach(0.0005, 0.05, (0.0, 1.0), 1.5, 1.0).program(shifted, machine.limits)
 
 
 def test_the_cli_refuses_bad_options_in_one_line(capsys, tmp_path) -> None:
@@ -121,6 +161,9 @@ def test_the_external_loop_round_trip_and_its_refusals(bundle, problem, tmp_path
     assert main(args) == 0
     assert json.loads(capsys.readouterr().out)["trial"] == 1
     first = load_trajectory(state / "next.csv")
+    written = load_trajectory(state / "ref_001.npz")
+    assert first.n > written.n and np.allclose(first.r[-written.n :], written.r, rtol=0, atol=1e-9)  # approach, trial 1
+    assert json.loads((state / "state.json").read_text())["approach"]["distance_m"] > 0
     log1 = _play(machine, state, 11, tmp_path / "t1.mcap")
     assert main([*args, "--trial-log", str(log1)]) == 0
     rec = json.loads(capsys.readouterr().out)
