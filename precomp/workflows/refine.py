@@ -95,8 +95,8 @@ def floor_seeds(settings: RefineSettings | None = None, count: int | None = None
 
 # --------------------------------------------------------------------------- the approach
 
-# An axis first moves where its target leaves the start by more than this, m (ten encoder counts: above any
-# rounding, below any feature of a part).
+# An axis first moves where its target leaves the start by more than this, m (above rounding and an encoder's
+# resolution, below any feature of a part).
 FIRST_MOVE_M = 1e-6
 
 
