@@ -127,6 +127,9 @@ def test_each_run_approaches_the_start_along_each_axis_first_move(bundle, proble
     assert wf.floor(Echo(), program, problem.contour, [0, 1]).time_s == pytest.approx(ref.duration_s)
     off = wf.Approach(0.0, 0.05, direction, 1.5, 1.0).program(ref, machine.limits)
     assert [s.kind for s in off.segments] == ["contour"]
+    assert wf.Approach.from_json(approach.to_json()) == approach
+    old_state = wf.Approach.from_json(None).program(ref, machine.limits)  # a state written before approaches
+    assert [s.kind for s in old_state.segments] == ["contour"]
     assert wf.first_move_direction(np.zeros((10, 2))) == (0.0, 0.0)
 
 
