@@ -50,8 +50,8 @@ m = y_k − y_{k−1}, G a Gaussian smoothing of SIGMA samples, λ = ``--secant-
 ``--step-schedule B1,B2,...`` (gauss_newton, tried and not kept: docs/results/refine.md): update k takes the step
 B_k (the last one from then on) instead of ``[ilc] step``, e.g. 1, 1/2, 1/3, which with an exact model averages
 the trials' noise. ``--start-memory-s S`` (tried and not kept): in the S seconds after each axis starts from rest
-(its target slower than 1 mm/s before), blended in over 10 ms, the correction averages every trial so far (memory
-0) instead of the latest one, since the run-to-run variation is largest there.
+(its target slower than ``[stage2] start_rest_m_s`` before), blended in over 10 ms, the correction averages every
+trial so far (memory 0) instead of the latest one, since the run-to-run variation is largest there.
 
 Every run is played as ``precomp refine`` plays it, its approach first (``refine.toml [approach]``;
 ``--approach-m 0``: from rest at the contour's start, as before stop 30).
@@ -87,7 +87,6 @@ from precomp.workflows import refine as wf
 
 KINDS = {"update": str, "target": str, "memory": int, "lowpass_order": int}
 SECANT_CLIP = (0.25, 2.0)
-START_REST_M_S = 1e-3  # --start-memory-s: an axis slower than this rests (stage 2's start_rest_m_s)
 
 
 def secant_gains(models: Any, refs: list[np.ndarray], outs: list[np.ndarray], sigma: float, lam_m: float) -> Any:
@@ -142,7 +141,7 @@ def start_windows(target_m: np.ndarray, rate_hz: float, window_s: float) -> np.n
     before), blurred over 10 ms."""
     from scipy.ndimage import gaussian_filter1d
 
-    rest = np.abs(np.gradient(target_m, axis=0) * rate_hz) < START_REST_M_S
+    rest = np.abs(np.gradient(target_m, axis=0) * rate_hz) < default_settings().stage2.start_rest_m_s
     w = np.zeros(target_m.shape)
     for a in range(target_m.shape[1]):
         for k in np.flatnonzero(rest[:-1, a] & ~rest[1:, a]) + 1:

@@ -295,13 +295,10 @@ def updater(
     raise PrecompError(f"refine: the method is one of {', '.join(METHODS)}, got {method!r}", option="method")
 
 
-def _measure(
-    machine: Any, ref: Trajectory, contour: Contour, seed: int, approach: Approach, checked: bool = True
-) -> tuple[np.ndarray, ContourMetrics]:
-    """Play ``ref`` with ``approach`` (within the machine's limits, unless ``checked`` is False) and measure the
-    contour's output: (output N × axes m, its contour error)."""
-    out = play(machine, approach.program(ref, machine.limits, check=checked), seed)
-    return out, l1_l2_linf(Trajectory(out, rate_hz=ref.rate_hz), contour)
+def _measure(machine: Any, program: Program, contour: Contour, seed: int) -> tuple[np.ndarray, ContourMetrics]:
+    """Play ``program`` and measure its contour's output: (output N × axes m, its contour error)."""
+    out = play(machine, program, seed)
+    return out, l1_l2_linf(Trajectory(out, rate_hz=program.rate_hz), contour)
 
 
 def refine(
@@ -335,11 +332,11 @@ def refine(
     # the same-time baseline is played as it is, as by `precomp optimize --run`: its constant progress speed turns
     # sharp corners with more than the machine's acceleration, which the machine's setpoint limiter clips
     same_time = baseline(contour, r0.duration_s, rate)
-    _, base = _measure(machine, same_time, contour, seed0, approach, checked=False)
+    _, base = _measure(machine, approach.program(same_time, machine.limits, check=False), contour, seed0)
     refs, outs, records = [r0.r.copy()], [], []
     for k in range(1, trials + 1):
         ref = Trajectory(refs[-1], rate_hz=rate, meta={**r0.meta, "method": f"precomp refine ({method})", "trial": k})
-        y, measured = _measure(machine, ref, contour, seed0 + k - 1, approach)
+        y, measured = _measure(machine, approach.program(ref, machine.limits), contour, seed0 + k - 1)
         outs.append(y)
         say(f"trial {k}: measured L2 {measured.l2_m * 1e6:.2f} µm, L∞ {measured.linf_m * 1e6:.2f} µm; updating")
         t0 = time.perf_counter()
@@ -361,10 +358,11 @@ def refine(
         refs.append(step.r)
     final_ref = Trajectory(refs[-1], rate_hz=rate, meta={**r0.meta, "method": f"precomp refine ({method})",
                                                           "trials": trials})  # fmt: skip
-    _, final = _measure(machine, final_ref, contour, seed0 + trials, approach)
+    final_program = approach.program(final_ref, machine.limits)
+    _, final = _measure(machine, final_program, contour, seed0 + trials)
     return RefineResult(
         part, contour.name, method, problem.tol_m, fl, base, first, records, final, final_ref, seed0 + trials,
-        approach.program(final_ref, machine.limits), [first.message] if first.message != "ok" else [],
+        final_program, [first.message] if first.message != "ok" else [],
     )  # fmt: skip
 
 
