@@ -53,6 +53,16 @@ the trials' noise. ``--start-memory-s S`` (tried and not kept): in the S seconds
 (its target slower than ``[stage2] start_rest_m_s`` before), blended in over 10 ms, the correction averages every
 trial so far (memory 0) instead of the latest one, since the run-to-run variation is largest there.
 
+``--start-step G`` (gauss_newton, tried and not kept at stop 31: docs/results/refine.md): in the 100 ms after each
+axis starts from rest inside the contour (and 10 ms before; the contour's own start, which the approach loads, is
+left out) only the share G of the step is taken, since there the runs scatter most (letter r's x breakaway at
+1.62 s: 4.6 µm standard deviation at one sample against a median of 1.0 along the path). ``--tangential-weight W``
+(gauss_newton, tried and not kept): the error e of the step is n nᵀe + W t tᵀe in stage 2's local frames (n the
+normal, t the tangent), so that a lag along the path weighs W of an error across it.
+
+``--influence-s S`` is ``refine.toml [trials] influence_s``, how long before each sample that breaks the tolerance or
+a limit a rejected step is halved (``--ilc out_of_tolerance_step=0.5`` switches the whole step off).
+
 Every run is played as ``precomp refine`` plays it, its approach first (``refine.toml [approach]``;
 ``--approach-m 0``: from rest at the contour's start, as before stop 30).
 
@@ -136,15 +146,53 @@ def with_step_schedule(ilc: Any, steps: list[float]) -> None:
     ilc.update = update
 
 
-def start_windows(target_m: np.ndarray, rate_hz: float, window_s: float) -> np.ndarray:
+def with_start_step(ilc: Any, share: float, window_s: float = 0.1) -> None:
+    """Patch ``ilc`` (an AnnILC, gauss_newton) so that it takes ``share`` of its step in :func:`start_windows` after
+    the axis starts inside the contour (``--start-step``)."""
+    w = start_windows(ilc.start.target, ilc.problem.rate_hz, window_s, skip_first=True)
+    plain = ilc._gauss_newton
+
+    def gauss_newton(corrected: Any, r_k: np.ndarray, latest_m: np.ndarray) -> np.ndarray:
+        return r_k + (1.0 - (1.0 - share) * w) * (plain(corrected, r_k, latest_m) - r_k)
+
+    ilc._gauss_newton = gauss_newton
+
+
+def with_tangential_weight(ilc: Any, weight: float) -> None:
+    """Patch ``ilc`` (an AnnILC, gauss_newton, target time_law) so that its error's component along the path weighs
+    ``weight`` (``--tangential-weight``); the step is ``[ilc] step`` throughout."""
+    from precomp.optimize.ilc import dense_jacobian, gauss_newton_step
+    from precomp.optimize.stage2 import normals
+
+    n = normals(ilc.start.alpha)
+    t = np.column_stack([n[:, 1], -n[:, 0]])
+
+    def gauss_newton(corrected: Any, r_k: np.ndarray, latest_m: np.ndarray) -> np.ndarray:
+        cfg = ilc.settings.ilc
+        e = ilc.start.target - predict(corrected, r_k)
+        e = n * np.sum(n * e, axis=1, keepdims=True) + weight * t * np.sum(t * e, axis=1, keepdims=True)
+        dr = np.column_stack(
+            [
+                gauss_newton_step(dense_jacobian(m, r_k[:, a]), e[:, a], cfg.weight_input)
+                for a, m in enumerate(corrected)
+            ]
+        )
+        return r_k + cfg.step * ilc.q(dr)
+
+    ilc._gauss_newton = gauss_newton
+
+
+def start_windows(target_m: np.ndarray, rate_hz: float, window_s: float, skip_first: bool = False) -> np.ndarray:
     """(N, 2) weights in [0, 1]: one in the ``window_s`` after each axis of ``target_m`` starts from rest (and 10 ms
-    before), blurred over 10 ms."""
+    before), blurred over 10 ms; with ``skip_first``, not at the contour's own start (a start in its first 50 ms)."""
     from scipy.ndimage import gaussian_filter1d
 
     rest = np.abs(np.gradient(target_m, axis=0) * rate_hz) < default_settings().stage2.start_rest_m_s
     w = np.zeros(target_m.shape)
     for a in range(target_m.shape[1]):
         for k in np.flatnonzero(rest[:-1, a] & ~rest[1:, a]) + 1:
+            if skip_first and k < 0.05 * rate_hz:
+                continue
             w[max(0, k - int(0.01 * rate_hz)) : k + int(window_s * rate_hz), a] = 1.0
         w[:, a] = np.clip(2.0 * gaussian_filter1d(w[:, a], 0.01 * rate_hz), 0.0, 1.0)
     return w
@@ -227,6 +275,8 @@ def _setup(args: argparse.Namespace) -> SimpleNamespace:
         settings = settings.with_ilc(**{**changes, "update": args.update})
     if args.approach_m is not None:
         settings = settings.with_approach(distance_m=args.approach_m)
+    if args.influence_s is not None:
+        settings = settings.with_trials(influence_s=args.influence_s)
     method = "lti" if args.update == "lti" else "ann"
     start = wf.stage2_start(problem, models, optimizer, r0.shape[0])
     approach = wf.Approach.for_problem(problem, start.target, settings.approach)
@@ -236,6 +286,14 @@ def _setup(args: argparse.Namespace) -> SimpleNamespace:
             raise SystemExit("ilc_study.py: error: --secant-gain needs --update gauss_newton and [ilc] target time_law")
         with_secant_gain(ilc, args.secant_gain, args.secant_lambda_um * 1e-6)
         wf.updater = lambda *a, **k: ilc  # loop: refine's updater, made with the same arguments, is this one
+    if args.start_step is not None or args.tangential_weight is not None:
+        if method != "ann" or settings.ilc.update != "gauss_newton" or settings.ilc.target != "time_law":
+            raise SystemExit("ilc_study.py: error: --start-step and --tangential-weight need --update gauss_newton")
+        if args.tangential_weight is not None:
+            with_tangential_weight(ilc, args.tangential_weight)
+        if args.start_step is not None:
+            with_start_step(ilc, args.start_step)
+        wf.updater = lambda *a, **k: ilc
     if args.step_schedule or args.start_memory_s:
         if method != "ann" or settings.ilc.update != "gauss_newton":
             raise SystemExit("ilc_study.py: error: --step-schedule and --start-memory-s need --update gauss_newton")
@@ -420,6 +478,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--secant-lambda-um", type=float, default=1.0, help="--secant-gain: its shrinkage to 1, µm")
     p.add_argument("--step-schedule", metavar="B1,B2,...", help="gauss_newton: update k's step B_k")
     p.add_argument("--start-memory-s", type=float, default=0.0, help="gauss_newton: memory 0 after axis starts, s")
+    p.add_argument("--start-step", type=float, help="gauss_newton: the step share after axis starts inside the contour")
+    p.add_argument("--tangential-weight", type=float, help="gauss_newton: the weight of the error along the path")
+    p.add_argument(
+        "--influence-s", type=float, help="refine.toml [trials] influence_s, s: where a rejected step is halved"
+    )
     p.add_argument("--approach-m", type=float, help="refine.toml [approach] distance_m (0: every run from rest)")
     p.add_argument("--models", help="the models' folder (default: the shipped models)")
     p.add_argument("--machine", help="a machine preset or file (default: the models' machine)")

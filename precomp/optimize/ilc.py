@@ -20,8 +20,11 @@ reference is "shifted to the current reference" by taking the same sample index.
   G the lifted impulse response (2N × 2N, both axes coupled) of the LTI model and e_k trial k's measured contour
   error (each sample's nearest contour point minus the sample), low-passed.
 
-Every update is held to the machine's limits and to the tolerance (:func:`backtrack`): a step that breaks either
-is halved until it does not (at most ``[trials] max_backtracks`` times), else the previous reference is kept.
+Every update is held to the machine's limits and to the tolerance (:func:`backtrack`): where a step breaks either,
+it is halved there (over the ``[trials] influence_s`` before each offending sample) until it does not, at most
+``[trials] max_backtracks`` times, after which the previous reference is kept there; elsewhere the whole step
+stands. Where the latest trial left the tolerance, the Gauss-Newton update takes ``[ilc] out_of_tolerance_step``
+instead of ``step`` there (:func:`influence_window`).
 Settings: ``refine.toml`` (:class:`RefineSettings`). All values SI.
 """
 
@@ -59,8 +62,8 @@ GN_TARGETS = ("time_law", "contour")
 class AnnILCSettings:
     """``[ilc]``: the model-based update's form (``update``), its step, the zero-phase low-pass (Hz) of the mean
     residual and of the step, how many trials it averages, the Gauss-Newton step's input weight (relative to
-    λ_max) and target, and the low-pass's higher cut-off (Hz) where the target is slower than ``corner_speed_m_s``
-    (m/s)."""
+    λ_max) and target, the low-pass's higher cut-off (Hz) where the target is slower than ``corner_speed_m_s``
+    (m/s), and the step taken where the latest trial left the tolerance."""
 
     update: str
     step: float
@@ -71,6 +74,7 @@ class AnnILCSettings:
     target: str
     corner_lowpass_hz: float
     corner_speed_m_s: float
+    out_of_tolerance_step: float
 
 
 @dataclass(frozen=True)
@@ -85,9 +89,11 @@ class LiftedILCSettings:
 
 @dataclass(frozen=True)
 class TrialSettings:
-    """``[trials]``: how many times a step that breaks the limits or the tolerance is halved."""
+    """``[trials]``: how many times a step that breaks the limits or the tolerance is halved where it does, and how
+    long before an offending sample (s) the changes of the reference that move it are taken to lie."""
 
     max_backtracks: int
+    influence_s: float
 
 
 @dataclass(frozen=True)
@@ -138,14 +144,20 @@ class RefineSettings:
                 f"refine.toml [ilc]: corner_lowpass_hz ({self.ilc.corner_lowpass_hz:g}) must be 0 (off) or at least "
                 f"lowpass_hz ({self.ilc.lowpass_hz:g})"
             )
+        if not self.ilc.out_of_tolerance_step > 0:
+            raise PrecompError(
+                f"refine.toml [ilc]: out_of_tolerance_step must be > 0, got {self.ilc.out_of_tolerance_step:g}"
+            )
         if self.ilc.memory < 0:
             raise PrecompError(f"refine.toml [ilc]: memory must be >= 0 (0: every trial), got {self.ilc.memory}")
         if not (self.lti.weight_input >= 0 and self.ilc.weight_input >= 0):
             raise PrecompError("refine.toml: [ilc] and [lti] weight_input must be >= 0")
         if not (self.approach.distance_m >= 0 and self.approach.dwell_s >= 0):
             raise PrecompError("refine.toml [approach]: distance_m and dwell_s must be >= 0 (distance 0: off)")
-        if self.trials.max_backtracks < 0 or self.floor.seeds < 2 or self.floor.first_seed < 0:
-            raise PrecompError("refine.toml: need [trials] max_backtracks >= 0, [floor] seeds >= 2, first_seed >= 0")
+        if self.trials.max_backtracks < 0 or not self.trials.influence_s >= 0:
+            raise PrecompError("refine.toml [trials]: need max_backtracks >= 0 and influence_s >= 0")
+        if self.floor.seeds < 2 or self.floor.first_seed < 0:
+            raise PrecompError("refine.toml [floor]: need seeds >= 2 and first_seed >= 0")
 
     def with_ilc(self, **changes: Any) -> RefineSettings:
         """A validated copy with ``[ilc]`` keys changed."""
@@ -156,6 +168,12 @@ class RefineSettings:
     def with_approach(self, **changes: Any) -> RefineSettings:
         """A validated copy with ``[approach]`` keys changed."""
         out = _config.replace(self, "refine", approach=_config.replace(self.approach, "refine [approach]", **changes))
+        out.validate()
+        return out
+
+    def with_trials(self, **changes: Any) -> RefineSettings:
+        """A validated copy with ``[trials]`` keys changed."""
+        out = _config.replace(self, "refine", trials=_config.replace(self.trials, "refine [trials]", **changes))
         out.validate()
         return out
 
@@ -330,8 +348,9 @@ def mean_residual(
 
 @dataclass(frozen=True)
 class Update:
-    """One ILC update: the next reference r (N, 2) m, the share α of the proposed step that was kept (0: the
-    previous reference again), its predicted output (N, 2) m (the corrected model's or the LTI's) and a note."""
+    """One ILC update: the next reference r (N, 2) m, the least share α of the proposed step kept at any sample (1:
+    the whole step everywhere; 0: the previous reference again somewhere), its predicted output (N, 2) m (the
+    corrected model's or the LTI's) and a note."""
 
     r: np.ndarray
     alpha: float
@@ -339,45 +358,103 @@ class Update:
     note: str = ""
 
 
+@dataclass(frozen=True)
+class Rejection:
+    """Why a reference is refused (one line), and the samples (indices) that break the limits or the tolerance."""
+
+    why: str
+    samples: np.ndarray
+
+
+def influence_window(samples: np.ndarray, n: int, rate_hz: float, influence_s: float) -> np.ndarray:
+    """(n,) weights in [0, 1]: one from ``influence_s`` before to ``_WINDOW_EDGE_S`` after each of ``samples`` (the
+    changes of a causal system's input that move an output sample lie before it), zero elsewhere, the edges blurred
+    over ``_WINDOW_EDGE_S`` (so that a step weighted by it has no jump)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    w = np.zeros(n)
+    before, after = int(round(influence_s * rate_hz)), int(round(_WINDOW_EDGE_S * rate_hz))
+    for j in np.unique(np.asarray(samples, dtype=int)):
+        w[max(0, j - before) : j + after + 1] = 1.0
+    if not w.any():
+        return w
+    return np.clip(2.0 * gaussian_filter1d(w, _WINDOW_EDGE_S * rate_hz), 0.0, 1.0)
+
+
+def _cut_regions(share: np.ndarray, rate_hz: float) -> str:
+    """Where ``share`` (N,) is visibly below 1 (by more than 0.1 %), as up to three time spans, s."""
+    cut = share < 0.999
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], cut.astype(int), [0]])))
+    spans = [f"{a / rate_hz:.3f}-{(b - 1) / rate_hz:.3f} s" for a, b in zip(edges[::2], edges[1::2], strict=True)]
+    return ", ".join(spans[:3]) + (f" and {len(spans) - 3} more" if len(spans) > 3 else "")
+
+
 def backtrack(
     r_old: np.ndarray,
     r_new: np.ndarray,
-    rejects: Callable[[np.ndarray], str],
+    rejects: Callable[[np.ndarray], Rejection | None],
     max_halvings: int,
-) -> tuple[np.ndarray, float, str]:
-    """r_old + α (r_new − r_old) for the largest α in 1, 1/2, ... (``max_halvings`` halvings) that ``rejects``
-    passes (returns "" for an acceptable reference, else why not); α = 0 (r_old) when none does.
-    Returns (r, α, note): the note names the first rejection when α < 1."""
+    window: Callable[[np.ndarray], np.ndarray],
+    rate_hz: float,
+) -> tuple[np.ndarray, np.ndarray, str]:
+    """r_old + s ⊙ (r_new − r_old), s (N,) the share of the step kept at each sample: 1 where ``rejects`` finds
+    nothing wrong; where it refuses (a :class:`Rejection`), s is halved over ``window(samples)`` ((N,) weights in
+    [0, 1]: fractional halvings at its edges) and tried again, at most ``max_halvings`` times per sample, after
+    which s is 0 there (the previous reference). If that is refused too, r_old everywhere. A step that breaks the
+    tolerance at one corner no longer shrinks everywhere else. Returns (r, s, note): the note names the first
+    rejection and where the step was cut (times at ``rate_hz``) when any s < 1."""
+    halvings = np.zeros(r_old.shape[0])
     first = ""
-    alpha = 1.0
-    for _ in range(max_halvings + 1):
-        r = r_old + alpha * (r_new - r_old)
-        why = rejects(r)
-        if not why:
-            note = "" if alpha == 1.0 else f"step halved to {alpha:g} ({first})"
-            return r, alpha, note
-        first = first or why
-        alpha *= 0.5
-    return r_old.copy(), 0.0, f"no step kept, the previous reference is played again ({first})"
+    for _ in range(4 * (max_halvings + 1)):  # each round cuts where it is refused; a few places may take turns
+        share = np.where(halvings > max_halvings + 1e-9, 0.0, 0.5**halvings)
+        r = r_old + share[:, None] * (r_new - r_old)
+        rejection = rejects(r)
+        if rejection is None:
+            if share.min() >= 1.0:
+                return r, share, ""
+            return r, share, f"step cut to {share.min():.3g} of it at {_cut_regions(share, rate_hz)} ({first})"
+        first = first or rejection.why
+        halvings += window(rejection.samples)
+    return r_old.copy(), np.zeros_like(halvings), f"no step kept, the previous reference is played again ({first})"
 
 
 def _limits_and_tolerance(
     problem: ContourProblem, output_of: Callable[[np.ndarray], np.ndarray], current: np.ndarray
-) -> Callable[[np.ndarray], str]:
+) -> Callable[[np.ndarray], Rejection | None]:
     """A ``rejects`` for :func:`backtrack`: the machine's limits on r, then the predicted output within μ, or,
     where the current reference's output (``current``, N × 2 m) is already outside μ, not further out than it."""
     allowed = max(problem.tol_m, float(np.max(deviation(current, problem.contour)))) * 1.001
 
-    def rejects(r: np.ndarray) -> str:
+    def rejects(r: np.ndarray) -> Rejection | None:
         viol = check_limits(Trajectory(r, rate_hz=problem.rate_hz), problem.limits)
         if viol:
-            return viol[0].describe()
-        worst = float(np.max(deviation(output_of(r), problem.contour)))
-        if worst > allowed:
-            return f"predicted L∞ {worst * 1e6:.1f} µm above the tolerance {allowed * 1e6:.1f} µm"
-        return ""
+            return Rejection(viol[0].describe(), np.array([min(v.sample, r.shape[0] - 1) for v in viol]))
+        dev = deviation(output_of(r), problem.contour)
+        if float(np.max(dev)) > allowed:
+            return Rejection(
+                f"predicted L∞ {float(np.max(dev)) * 1e6:.1f} µm above the tolerance {allowed * 1e6:.1f} µm",
+                np.flatnonzero(dev > allowed),
+            )
+        return None
 
     return rejects
+
+
+def _held_step(
+    problem: ContourProblem,
+    settings: RefineSettings,
+    r_k: np.ndarray,
+    r_new: np.ndarray,
+    rejects: Callable[[np.ndarray], Rejection | None],
+) -> tuple[np.ndarray, float, str]:
+    """:func:`backtrack` with ``refine.toml [trials]``'s halvings and window: (r, least share kept, note)."""
+    n, rate = r_k.shape[0], problem.rate_hz
+
+    def window(samples: np.ndarray) -> np.ndarray:
+        return influence_window(samples, n, rate, settings.trials.influence_s)
+
+    r, share, note = backtrack(r_k, r_new, rejects, settings.trials.max_backtracks, window, rate)
+    return r, float(share.min()), note
 
 
 # --------------------------------------------------------------------------- model-based ILC
@@ -431,9 +508,9 @@ class AnnILC:
         if self.settings.ilc.update == "stage2":
             r_new, note = self._stage2(corrected, r_k, progress)
         else:
-            r_new, note = self._gauss_newton(corrected, r_k), ""
+            r_new, note = self._gauss_newton(corrected, r_k, np.asarray(measured[-1], dtype=float)), ""
         rejects = _limits_and_tolerance(self.problem, lambda r: predict(corrected, r), predict(corrected, r_k))
-        r, alpha, why = backtrack(r_k, r_new, rejects, self.settings.trials.max_backtracks)
+        r, alpha, why = _held_step(self.problem, self.settings, r_k, r_new, rejects)
         if note:  # stage 2 kept its warm start: no step
             alpha = 0.0
         return Update(r, alpha, predict(corrected, r), "; ".join(n for n in (note, why) if n))
@@ -451,11 +528,14 @@ class AnnILC:
         s2 = solve_stage2(self.problem, corrected, start, self.optimizer, progress=on_iter)
         return (s2.r, "") if s2.improved else (r_k.copy(), f"stage 2: {s2.message}")
 
-    def _gauss_newton(self, corrected: Sequence[CorrectedModel], r_k: np.ndarray) -> np.ndarray:
-        """r_k + step · Q[(JᵀJ + w λ_max I)⁻¹ Jᵀ e] per axis: e the corrected models' error at r_k (``[ilc]
+    def _gauss_newton(self, corrected: Sequence[CorrectedModel], r_k: np.ndarray, latest_m: np.ndarray) -> np.ndarray:
+        """r_k + β ⊙ Q[(JᵀJ + w λ_max I)⁻¹ Jᵀ e] per axis: e the corrected models' error at r_k (``[ilc]
         target``: to stage 2's target Ξ̄, "time_law", or each sample to its nearest contour point, "contour"), J the
         ANN's Jacobian at r_k, Q the :class:`RobustnessFilter` (``[ilc] lowpass_hz``, ``corner_lowpass_hz`` where the
-        target is slow: the models do not predict the machine's response above them)."""
+        target is slow: the models do not predict the machine's response above them), β (N,) the step: ``[ilc]
+        step``, and ``out_of_tolerance_step`` over the :func:`influence_window` of the samples where the latest
+        trial's output (``latest_m``, N × 2 m) left the tolerance: there the error is no run-to-run noise, whose
+        learning the smaller step limits."""
         cfg = self.settings.ilc
         y = predict(corrected, r_k)
         e = contour_error(y, self.problem.contour) if cfg.target == "contour" else self.start.target - y
@@ -465,7 +545,10 @@ class AnnILC:
                 for a, m in enumerate(corrected)
             ]
         )
-        return r_k + cfg.step * self.q(dr)
+        out = np.flatnonzero(deviation(latest_m, self.problem.contour) > self.problem.tol_m)
+        w = influence_window(out, r_k.shape[0], self.problem.rate_hz, self.settings.trials.influence_s)
+        beta = cfg.step + (cfg.out_of_tolerance_step - cfg.step) * w
+        return r_k + beta[:, None] * self.q(dr)
 
 
 def dense_jacobian(model: Any, r: np.ndarray) -> np.ndarray:
@@ -559,5 +642,5 @@ class LiftedILC:
             return y_k + (self.G @ (r - r_k).T.reshape(-1)).reshape(-1, n).T
 
         rejects = _limits_and_tolerance(self.problem, output_of, y_k)
-        r, alpha, note = backtrack(r_k, r_k + dr, rejects, self.settings.trials.max_backtracks)
+        r, alpha, note = _held_step(self.problem, self.settings, r_k, r_k + dr, rejects)
         return Update(r, alpha, output_of(r), note)

@@ -181,7 +181,8 @@ def times_floor(measured: ContourMetrics, fl: ContourMetrics) -> dict[str, float
 @dataclass
 class Trial:
     """One trial: ``reference`` (r_{k−1}) played with ``seed``, its measured metrics, and the update that followed
-    (α: the share of the proposed step kept, 1 the whole; ``note`` says why less)."""
+    (α: the least share of the proposed step kept at any sample, 1 the whole step everywhere; ``note`` says where
+    and why less)."""
 
     trial: int
     seed: int

@@ -19,9 +19,11 @@ from precomp.optimize.ilc import (
     CorrectedModel,
     LiftedILC,
     RefineSettings,
+    Rejection,
     RobustnessFilter,
     backtrack,
     gauss_newton_step,
+    influence_window,
     lifted_response,
     lowpass,
     refine_settings,
@@ -141,12 +143,57 @@ def test_lifted_lti_ilc_reaches_the_noise_floor_within_the_limits(setup) -> None
         assert check_limits(Trajectory(r, rate_hz=RATE), LIMITS) == []
 
 
-def test_a_step_that_breaks_the_limits_is_halved_or_dropped() -> None:
-    r_old, r_new = np.zeros((5, 2)), np.ones((5, 2))
-    r, alpha, note = backtrack(r_old, r_new, lambda r: "too far" if r.max() > 0.3 else "", 4)
-    assert alpha == 0.25 and np.allclose(r, 0.25) and "too far" in note
-    r, alpha, note = backtrack(r_old, r_new, lambda r: "never", 2)
-    assert alpha == 0.0 and np.all(r == 0) and "previous reference" in note
+def test_a_step_that_breaks_the_limits_is_halved_where_it_does_or_dropped() -> None:
+    """A step refused at sample 60 of 200 is halved there (twice, to 1/4: the first share under 0.3) over the window
+    before it, and kept whole far from it; one refused everywhere leaves the previous reference."""
+    n = 200
+    r_old, r_new = np.zeros((n, 2)), np.ones((n, 2))
+
+    def window(samples: np.ndarray) -> np.ndarray:
+        return influence_window(samples, n, RATE, 0.05)
+
+    def near_60(r: np.ndarray) -> Rejection | None:
+        return Rejection("too far", np.array([60])) if r[60].max() > 0.3 else None
+
+    r, share, note = backtrack(r_old, r_new, near_60, 4, window, RATE)
+    assert share[60] == 0.25 and np.allclose(r[:, 0], share) and np.allclose(r[:, 1], share)
+    assert share[:20].min() == 1.0 and share[90:].min() == 1.0  # 20 samples (50 ms) before, 10 ms after: untouched
+    assert share[45:62].max() == 0.25 and "too far" in note
+    span = note.split(" at ")[1].split(" s ")[0].split("-")  # where it was cut, s: around sample 60 (0.150 s)
+    assert float(span[0]) < 0.1 < 0.15 < float(span[1]) < 0.2, note
+    r, share, note = backtrack(r_old, r_new, lambda r: Rejection("never", np.array([5])), 2, window, RATE)
+    assert np.all(share == 0) and np.all(r == 0) and "previous reference" in note
+    r, share, note = backtrack(r_old, r_new, lambda r: None, 2, window, RATE)
+    assert np.all(share == 1) and np.all(r == 1) and note == ""
+
+
+def test_the_influence_window_covers_the_span_before_each_sample() -> None:
+    w = influence_window(np.array([100, 300]), 400, RATE, 0.05)  # 20 samples before, 4 after, blurred over 4
+    assert w[80:105].min() == 1.0 and w[280:305].min() == 1.0
+    assert w[:60].max() < 1e-3 and w[125:260].max() < 1e-3 and w[330:].max() < 1e-3
+    assert np.all(np.abs(np.diff(w)) < 0.2)  # no jump: a step weighted by it stays smooth
+    assert not influence_window(np.array([], dtype=int), 400, RATE, 0.05).any()
+
+
+def test_the_update_takes_the_whole_step_where_the_trial_left_the_tolerance(setup) -> None:
+    """The Gauss-Newton step with [ilc] step 0.5 and out_of_tolerance_step 1: where the latest trial's output
+    leaves μ the change of the reference is twice what it is with out_of_tolerance_step 0.5, elsewhere the same."""
+    n = setup.r0.shape[0]
+    y = setup.plant.run(Trajectory(setup.r0, rate_hz=RATE), seed=1).measured
+    out = y.copy()
+    out[n // 2 : n // 2 + 3] += 3 * TOL  # three samples far outside μ mid-way
+    base = refine_settings().with_ilc(step=0.5, out_of_tolerance_step=0.5)
+    boost = base.with_ilc(out_of_tolerance_step=1.0)
+    steps = []
+    for settings in (base, boost):
+        ilc = AnnILC(setup.problem, (setup.model, setup.model), setup.start, settings, optimizer=OPTIMIZER)
+        b = ilc.bias([setup.r0], [y])
+        corrected = tuple(CorrectedModel(setup.model, b[:, a]) for a in range(2))
+        steps.append(ilc._gauss_newton(corrected, setup.r0, out) - setup.r0)
+    inside = slice(n // 2 - 10, n // 2 + 3)  # 25 ms before the samples to the samples themselves
+    np.testing.assert_allclose(steps[1][inside], 2 * steps[0][inside], rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(steps[1][: n // 4], steps[0][: n // 4], rtol=0, atol=0)
+    assert np.abs(steps[0][inside]).max() > 0  # there is a step to double
 
 
 def test_the_corrected_model_adds_its_bias_and_keeps_the_models_jacobian(setup) -> None:
@@ -204,6 +251,8 @@ def test_the_settings_are_checked() -> None:
         refine_settings().with_ilc(lowpass_hz=40.0, corner_lowpass_hz=20.0)
     with pytest.raises(PrecompError, match="corner_speed_m_s"):
         refine_settings().with_ilc(corner_speed_m_s=-0.01)
+    with pytest.raises(PrecompError, match="out_of_tolerance_step"):
+        refine_settings().with_ilc(out_of_tolerance_step=0.0)
 
 
 def test_the_robustness_filter_raises_its_cutoff_only_where_the_target_is_slow() -> None:
