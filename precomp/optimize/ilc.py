@@ -24,7 +24,7 @@ Every update is held to the machine's limits and to the tolerance (:func:`backtr
 it is halved there (over the ``[trials] influence_s`` before each offending sample) until it does not, at most
 ``[trials] max_backtracks`` times, after which the previous reference is kept there; elsewhere the whole step
 stands. Where the latest trial left the tolerance, the Gauss-Newton update takes ``[ilc] out_of_tolerance_step``
-instead of ``step`` there (:func:`influence_window`).
+instead of ``step`` there on each axis that moves (:func:`influence_window`, :func:`axes_moving`).
 Settings: ``refine.toml`` (:class:`RefineSettings`). All values SI.
 """
 
@@ -381,6 +381,15 @@ def influence_window(samples: np.ndarray, n: int, rate_hz: float, influence_s: f
     return np.clip(2.0 * gaussian_filter1d(w, _WINDOW_EDGE_S * rate_hz), 0.0, 1.0)
 
 
+def axes_moving(target_m: np.ndarray, rate_hz: float, rest_m_s: float) -> np.ndarray:
+    """(N, axes) weights in [0, 1]: one where that axis's target (N × axes, m) moves at ``rest_m_s`` (m/s) or faster
+    (``[stage2] start_rest_m_s``), zero where it rests, the edges blurred over ``_WINDOW_EDGE_S``."""
+    from scipy.ndimage import gaussian_filter1d
+
+    moving = (np.abs(np.gradient(np.asarray(target_m, dtype=float), axis=0)) * rate_hz >= rest_m_s).astype(float)
+    return np.clip(2.0 * gaussian_filter1d(moving, _WINDOW_EDGE_S * rate_hz, axis=0), 0.0, 1.0)
+
+
 def _cut_regions(share: np.ndarray, rate_hz: float) -> str:
     """Where ``share`` (N,) is visibly below 1 (by more than 0.1 %), as up to three time spans, s."""
     cut = share < 0.999
@@ -485,6 +494,7 @@ class AnnILC:
             start.target, problem.rate_hz, cfg.lowpass_hz, cfg.lowpass_order, cfg.corner_lowpass_hz,
             cfg.corner_speed_m_s,
         )  # fmt: skip
+        self.moving = axes_moving(start.target, problem.rate_hz, self.optimizer.stage2.start_rest_m_s)
 
     def bias(self, references: Sequence[np.ndarray], measured: Sequence[np.ndarray]) -> np.ndarray:
         """b = Q(ē) (N, 2), m (Q the :class:`RobustnessFilter`), times ``[ilc] step`` for the stage-2 update (the
@@ -532,10 +542,12 @@ class AnnILC:
         """r_k + β ⊙ Q[(JᵀJ + w λ_max I)⁻¹ Jᵀ e] per axis: e the corrected models' error at r_k (``[ilc]
         target``: to stage 2's target Ξ̄, "time_law", or each sample to its nearest contour point, "contour"), J the
         ANN's Jacobian at r_k, Q the :class:`RobustnessFilter` (``[ilc] lowpass_hz``, ``corner_lowpass_hz`` where the
-        target is slow: the models do not predict the machine's response above them), β (N,) the step: ``[ilc]
+        target is slow: the models do not predict the machine's response above them), β (N × 2) the step: ``[ilc]
         step``, and ``out_of_tolerance_step`` over the :func:`influence_window` of the samples where the latest
-        trial's output (``latest_m``, N × 2 m) left the tolerance: there the error is no run-to-run noise, whose
-        learning the smaller step limits."""
+        trial's output (``latest_m``, N × 2 m) left the tolerance, on each axis where its target moves
+        (:func:`axes_moving`): there the error is no run-to-run noise, whose learning the smaller step limits; an
+        axis at rest keeps ``step``, since friction holds it where a pulse of its reference leaves it, which the
+        networks do not predict."""
         cfg = self.settings.ilc
         y = predict(corrected, r_k)
         e = contour_error(y, self.problem.contour) if cfg.target == "contour" else self.start.target - y
@@ -547,8 +559,8 @@ class AnnILC:
         )
         out = np.flatnonzero(deviation(latest_m, self.problem.contour) > self.problem.tol_m)
         w = influence_window(out, r_k.shape[0], self.problem.rate_hz, self.settings.trials.influence_s)
-        beta = cfg.step + (cfg.out_of_tolerance_step - cfg.step) * w
-        return r_k + beta[:, None] * self.q(dr)
+        beta = cfg.step + (cfg.out_of_tolerance_step - cfg.step) * w[:, None] * self.moving
+        return r_k + beta * self.q(dr)
 
 
 def dense_jacobian(model: Any, r: np.ndarray) -> np.ndarray:

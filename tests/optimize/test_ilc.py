@@ -177,23 +177,31 @@ def test_the_influence_window_covers_the_span_before_each_sample() -> None:
 
 def test_the_update_takes_the_whole_step_where_the_trial_left_the_tolerance(setup) -> None:
     """The Gauss-Newton step with [ilc] step 0.5 and out_of_tolerance_step 1: where the latest trial's output
-    leaves μ the change of the reference is twice what it is with out_of_tolerance_step 0.5, elsewhere the same."""
+    leaves μ the change of the reference is twice what it is with out_of_tolerance_step 0.5 on an axis whose target
+    moves there, the same on an axis at rest and everywhere else."""
     n = setup.r0.shape[0]
     y = setup.plant.run(Trajectory(setup.r0, rate_hz=RATE), seed=1).measured
     out = y.copy()
-    out[n // 2 : n // 2 + 3] += 3 * TOL  # three samples far outside μ mid-way
     base = refine_settings().with_ilc(step=0.5, out_of_tolerance_step=0.5)
     boost = base.with_ilc(out_of_tolerance_step=1.0)
+    ilcs = [
+        AnnILC(setup.problem, (setup.model, setup.model), setup.start, s, optimizer=OPTIMIZER) for s in (base, boost)
+    ]
+    moving = ilcs[0].moving
+    j = int(np.flatnonzero((moving[:, 0] == 1.0) & (moving[:, 1] == 0.0))[0]) + 30  # x moves, y rests
+    assert moving[j - 25 : j + 5, 0].min() == 1.0 and moving[j - 25 : j + 5, 1].max() == 0.0
+    out[j : j + 3] += 3 * TOL  # three samples far outside μ
     steps = []
-    for settings in (base, boost):
-        ilc = AnnILC(setup.problem, (setup.model, setup.model), setup.start, settings, optimizer=OPTIMIZER)
+    for ilc in ilcs:
         b = ilc.bias([setup.r0], [y])
         corrected = tuple(CorrectedModel(setup.model, b[:, a]) for a in range(2))
         steps.append(ilc._gauss_newton(corrected, setup.r0, out) - setup.r0)
-    inside = slice(n // 2 - 10, n // 2 + 3)  # 25 ms before the samples to the samples themselves
-    np.testing.assert_allclose(steps[1][inside], 2 * steps[0][inside], rtol=1e-9, atol=1e-15)
-    np.testing.assert_allclose(steps[1][: n // 4], steps[0][: n // 4], rtol=0, atol=0)
-    assert np.abs(steps[0][inside]).max() > 0  # there is a step to double
+    inside = slice(j - 10, j + 3)  # 25 ms before the samples to the samples themselves
+    np.testing.assert_allclose(steps[1][inside, 0], 2 * steps[0][inside, 0], rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(steps[1][inside, 1], steps[0][inside, 1], rtol=1e-9, atol=1e-15)  # y at rest
+    far = np.r_[0 : max(0, j - 60), j + 60 : n]
+    np.testing.assert_allclose(steps[1][far], steps[0][far], rtol=0, atol=0)
+    assert np.abs(steps[0][inside, 0]).max() > 0  # there is a step to double
 
 
 def test_the_corrected_model_adds_its_bias_and_keeps_the_models_jacobian(setup) -> None:
