@@ -282,6 +282,14 @@ def lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float, order: int) -> np.n
 _WINDOW_EDGE_S = 0.01
 
 
+def _blurred(mask: np.ndarray, rate_hz: float) -> np.ndarray:
+    """A 0/1 mask (N,) or (N, axes) along time as weights in [0, 1]: its edges blurred over ``_WINDOW_EDGE_S`` (a
+    Gaussian, doubled and clipped, so that the inside stays 1 and the mask's span does not shrink)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    return np.clip(2.0 * gaussian_filter1d(np.asarray(mask, dtype=float), _WINDOW_EDGE_S * rate_hz, axis=0), 0.0, 1.0)
+
+
 def path_speed(target_m: np.ndarray, rate_hz: float) -> np.ndarray:
     """The speed along a sampled path (N,), m/s, of its samples (N, 2), m, at ``rate_hz`` (central differences)."""
     return np.linalg.norm(np.gradient(np.asarray(target_m, dtype=float), axis=0), axis=1) * rate_hz
@@ -308,11 +316,8 @@ class RobustnessFilter:
         corner_cutoff_hz: float = 0.0,
         corner_speed_m_s: float = 0.0,
     ) -> None:
-        from scipy.ndimage import gaussian_filter1d
-
         self.rate_hz, self.cutoff_hz, self.order, self.corner_cutoff_hz = rate_hz, cutoff_hz, order, corner_cutoff_hz
-        slow = (path_speed(target_m, rate_hz) < corner_speed_m_s).astype(float)
-        w = np.clip(2.0 * gaussian_filter1d(slow, _WINDOW_EDGE_S * rate_hz), 0.0, 1.0)
+        w = _blurred(path_speed(target_m, rate_hz) < corner_speed_m_s, rate_hz)
         self.weight = w if corner_cutoff_hz > cutoff_hz > 0 and corner_speed_m_s > 0 else np.zeros_like(w)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
@@ -370,24 +375,17 @@ def influence_window(samples: np.ndarray, n: int, rate_hz: float, influence_s: f
     """(n,) weights in [0, 1]: one from ``influence_s`` before to ``_WINDOW_EDGE_S`` after each of ``samples`` (the
     changes of a causal system's input that move an output sample lie before it), zero elsewhere, the edges blurred
     over ``_WINDOW_EDGE_S`` (so that a step weighted by it has no jump)."""
-    from scipy.ndimage import gaussian_filter1d
-
     w = np.zeros(n)
     before, after = int(round(influence_s * rate_hz)), int(round(_WINDOW_EDGE_S * rate_hz))
     for j in np.unique(np.asarray(samples, dtype=int)):
         w[max(0, j - before) : j + after + 1] = 1.0
-    if not w.any():
-        return w
-    return np.clip(2.0 * gaussian_filter1d(w, _WINDOW_EDGE_S * rate_hz), 0.0, 1.0)
+    return _blurred(w, rate_hz) if w.any() else w
 
 
 def axes_moving(target_m: np.ndarray, rate_hz: float, rest_m_s: float) -> np.ndarray:
     """(N, axes) weights in [0, 1]: one where that axis's target (N × axes, m) moves at ``rest_m_s`` (m/s) or faster
     (``[stage2] start_rest_m_s``), zero where it rests, the edges blurred over ``_WINDOW_EDGE_S``."""
-    from scipy.ndimage import gaussian_filter1d
-
-    moving = (np.abs(np.gradient(np.asarray(target_m, dtype=float), axis=0)) * rate_hz >= rest_m_s).astype(float)
-    return np.clip(2.0 * gaussian_filter1d(moving, _WINDOW_EDGE_S * rate_hz, axis=0), 0.0, 1.0)
+    return _blurred(np.abs(np.gradient(np.asarray(target_m, dtype=float), axis=0)) * rate_hz >= rest_m_s, rate_hz)
 
 
 def _cut_regions(share: np.ndarray, rate_hz: float) -> str:

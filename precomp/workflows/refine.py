@@ -519,7 +519,8 @@ def next_reference(
         with atomic_write(sf.log(k), "wb") as fh:
             fh.write(log_path.read_bytes())
     refs = [ref.r for ref in written]
-    outs = [contour_samples(p, read_run(sf.log(j)).measured) for j, p in enumerate(played, start=1)]
+    logs = [read_run(sf.log(j)).measured for j in range(1, k)] + [run.measured]  # trial k's: read above
+    outs = [contour_samples(p, y) for p, y in zip(played, logs, strict=True)]
     with np.load(sf.path / "start.npz") as z:
         start = Stage2Start(z["target"], refs[-1], z["alpha"])
     ilc = updater(
