@@ -3,6 +3,7 @@
 Usage:
   python scripts/ilc_study.py transfer PART --amax A [--rounds R] [--update U] [options]
   python scripts/ilc_study.py loop PART --amax A [--trials 3] [--seed 0] [--update U] [options]
+  python scripts/ilc_study.py draws PART --amax A [--draws 20] [options]
   python scripts/ilc_study.py response PART --amax A
   python scripts/ilc_study.py dither PART --amax A [--compare-machine FILE]
   python scripts/ilc_study.py repeat PART --amax A [--trials K] [--seed S] [--update U] [options]
@@ -18,6 +19,11 @@ on S fresh seeds (1000 + 1000 k on) and the mean output's error is compared with
 ``loop``: ``precomp refine``'s loop (precomp.workflows.refine.refine, the same seeds; the first try from the cache,
 which is what ``optimize_contour`` gives), plus the final reference run on 10 more seeds (5000 on):
 ``final_on_seeds`` has its mean single-run error ``per_run_mean``, the mean output's (``systematic``) and the floor.
+
+``draws``: ``loop`` with ``precomp refine --seed`` 0 … D − 1 (``--draws D``): since the trials' seeds are a draw as much
+as the final run's, how many draws meet issue 20's refine criteria (L2 ≤ 1.3 × the floor, L∞ ≥ 85 % better than the
+same-time baseline) on the fresh seed (``met_fresh_seed``, what ``precomp refine`` reports) and on the mean of the
+final reference's 10 more seeds (``met_ten_seeds``), with the medians of each figure.
 
 ``response``: how well the models predict the machine's response to a small change of the reference: r_0 plus a
 1 µm band-limited random change, run with the same seed as r_0 (the same seed gives the same run-to-run variation,
@@ -60,6 +66,11 @@ left out) only the share G of the step is taken, since there the runs scatter mo
 (gauss_newton, tried and not kept): the error e of the step is n nᵀe + W t tᵀe in stage 2's local frames (n the
 normal, t the tangent), so that a lag along the path weighs W of an error across it.
 
+``--response-fir HALF`` (gauss_newton, tried and not kept at stop 32: docs/optimization.md): from the second update on
+the step goes through H J instead of J, H per axis the map from the models' predicted change between the last two
+trials to the measured one, H v = h_m ⋆ (moving ⊙ v) + h_r ⋆ (resting ⊙ v) with two FIRs of lags −HALF..HALF fitted
+by least squares and shrunk to the identity (``--response-lambda``); it prints the taps it fits.
+
 ``--influence-s S`` is ``refine.toml [trials] influence_s``, how long before each sample that breaks the tolerance or
 a limit a rejected step is halved (``--ilc out_of_tolerance_step=0.5`` switches the whole step off).
 
@@ -76,6 +87,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -112,27 +124,82 @@ def secant_gains(models: Any, refs: list[np.ndarray], outs: list[np.ndarray], si
     return np.clip(g, *SECANT_CLIP)
 
 
-def with_secant_gain(ilc: Any, sigma: float, lam_m: float) -> None:
-    """Patch ``ilc`` (an AnnILC, gauss_newton) so that its step goes through diag(g) J (``--secant-gain``): each
-    update computes g, and the package's Jacobian of axis a's corrected model is scaled by g_a."""
+def with_jacobian_map(ilc: Any, estimate: Any, apply: Any) -> None:
+    """Patch ``ilc`` (an AnnILC, gauss_newton) so that each update first computes ``estimate(references, measured)``
+    and its step goes through ``apply(estimate, a, J)`` in place of axis a's Jacobian J (None: J as it is)."""
     from precomp.optimize import ilc as ilc_mod
 
     plain_update, plain_jacobian = ilc.update, ilc_mod.dense_jacobian
-    gains: list[Any] = [None]
+    state: list[Any] = [None]
 
     def update(references: Any, measured: Any, progress: Any = None) -> Any:
-        gains[0] = secant_gains(ilc.models, list(references), list(measured), sigma, lam_m)
+        state[0] = estimate(list(references), list(measured))
         return plain_update(references, measured, progress)
 
     def jacobian(model: Any, r: np.ndarray) -> np.ndarray:
         J = plain_jacobian(model, r)
         base = getattr(model, "model", model)  # a CorrectedModel's own model
-        if gains[0] is None or not any(base is m for m in ilc.models):
+        if state[0] is None or not any(base is m for m in ilc.models):
             return J
         a = next(k for k, m in enumerate(ilc.models) if base is m)
-        return gains[0][:, a : a + 1] * J
+        return apply(state[0], a, J)
 
     ilc.update, ilc_mod.dense_jacobian = update, jacobian
+
+
+def with_secant_gain(ilc: Any, sigma: float, lam_m: float) -> None:
+    """Patch ``ilc`` so that its step goes through diag(g) J (``--secant-gain``): each update computes g, and the
+    package's Jacobian of axis a's corrected model is scaled by g_a."""
+    with_jacobian_map(
+        ilc,
+        lambda refs, outs: secant_gains(ilc.models, refs, outs, sigma, lam_m),
+        lambda g, a, J: g[:, a : a + 1] * J,
+    )
+
+
+def response_filters(
+    models: Any, refs: list[np.ndarray], outs: list[np.ndarray], moving: np.ndarray, half: int, lam: float
+) -> Any:
+    """Per axis the (N × N) map H from the models' predicted change between the last two trials to the machine's
+    measured one, or None before the second trial (``--response-fir``): H v = h_m ⋆ (moving ⊙ v) + h_r ⋆ (rest ⊙ v),
+    two FIRs of lags −half..half fitted by least squares, shrunk to the identity by ``lam`` (relative to the
+    regressors' energy)."""
+    if len(refs) < 2:
+        return None
+    p = predict(models, refs[-1]) - predict(models, refs[-2])
+    m = outs[-1] - outs[-2]
+    n, lags = p.shape[0], range(-half, half + 1)
+    out = []
+    for a in range(p.shape[1]):
+        parts = [p[:, a] * moving[:, a], p[:, a] * (1.0 - moving[:, a])]
+        X = np.column_stack([np.eye(n, k=-lag) @ v for v in parts for lag in lags])
+        h0 = np.array([1.0 if lag == 0 else 0.0 for _ in parts for lag in lags])
+        G = X.T @ X
+        reg = lam * np.trace(G) / G.shape[0]
+        h = np.linalg.solve(G + reg * np.eye(G.shape[0]), X.T @ m[:, a] + reg * h0)
+        fit0, fit = np.sum((m[:, a] - X @ h0) ** 2), np.sum((m[:, a] - X @ h) ** 2)
+        k = len(lags)
+        masks = (moving[:, a], 1.0 - moving[:, a])
+        H = np.zeros((n, n))
+        for i, (mask, lag) in enumerate((mask, lag) for mask in masks for lag in lags):
+            H += h[i] * np.eye(n, k=-lag) * mask[None, :]
+        print(
+            f"response-fir axis {a}: taps moving {np.round(h[:k], 2).tolist()} rest {np.round(h[k:], 2).tolist()}, "
+            f"residual {fit / max(fit0, 1e-30):.3f} of the identity's",
+            file=sys.stderr,
+        )
+        out.append(H)
+    return out
+
+
+def with_response_fir(ilc: Any, half: int, lam: float) -> None:
+    """Patch ``ilc`` so that from the second update its step goes through H_a J, H_a the :func:`response_filters`
+    of axis a (``--response-fir``)."""
+    with_jacobian_map(
+        ilc,
+        lambda refs, outs: response_filters(ilc.models, refs, outs, ilc.moving, half, lam),
+        lambda H, a, J: H[a] @ J,
+    )
 
 
 def with_step_schedule(ilc: Any, steps: list[float]) -> None:
@@ -286,6 +353,11 @@ def _setup(args: argparse.Namespace) -> SimpleNamespace:
             raise SystemExit("ilc_study.py: error: --secant-gain needs --update gauss_newton and [ilc] target time_law")
         with_secant_gain(ilc, args.secant_gain, args.secant_lambda_um * 1e-6)
         wf.updater = lambda *a, **k: ilc  # loop: refine's updater, made with the same arguments, is this one
+    if args.response_fir is not None:
+        if method != "ann" or settings.ilc.update != "gauss_newton":
+            raise SystemExit("ilc_study.py: error: --response-fir needs --update gauss_newton")
+        with_response_fir(ilc, args.response_fir, args.response_lambda)
+        wf.updater = lambda *a, **k: ilc
     if args.start_step is not None or args.tangential_weight is not None:
         if method != "ann" or settings.ilc.update != "gauss_newton" or settings.ilc.target != "time_law":
             raise SystemExit("ilc_study.py: error: --start-step and --tangential-weight need --update gauss_newton")
@@ -353,6 +425,39 @@ def loop(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     keys = ("trial", "alpha", "note", "update_s", "predicted_next")
     out["details"] = [{k: t[k] for k in keys} for t in res.details()["trials"]]
     return out
+
+
+def draws(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
+    """``loop`` with refine's seed 0 … ``--draws`` − 1: how often issue 20's refine criteria hold on the fresh seed,
+    and on the mean of the final reference's 10 more seeds (the trials' own seeds are a draw too)."""
+    L2_X, LINF_PCT = 1.3, 85.0
+    rows = []
+    for seed in range(args.draws):
+        args.seed = seed
+        out = loop(args, s)
+        fin, ten, fl = out["final"], out["final_on_seeds"], out["floor"]["l2_um"]
+        base = out["baseline"]["linf_um"]
+        rows.append({
+            "seed": seed, "x_floor_l2": fin["x_floor"]["l2"], "linf_gain_pct": fin["improvement_pct"]["linf"],
+            "linf_um": fin["measured"]["linf_um"], "baseline_linf_um": base,
+            "ten_seeds_x_floor_l2": ten["per_run_mean"][1] / fl,
+            "ten_seeds_linf_gain_pct": 100.0 * (1.0 - ten["per_run_mean"][2] / base),
+            "systematic_l2_um": ten["systematic"][1], "final_floor_l2_x": ten["floor"][1] / fl,
+        })  # fmt: skip
+
+    def met(key_l2: str, key_linf: str) -> dict[str, int]:
+        l2 = [r[key_l2] <= L2_X for r in rows]
+        linf = [r[key_linf] >= LINF_PCT for r in rows]
+        return {"l2": sum(l2), "linf": sum(linf), "both": sum(a and b for a, b in zip(l2, linf, strict=True))}
+
+    med = {k: float(np.median([r[k] for r in rows])) for k in rows[0] if k != "seed"}
+    return {
+        "draws": args.draws,
+        "met_fresh_seed": met("x_floor_l2", "linf_gain_pct"),
+        "met_ten_seeds": met("ten_seeds_x_floor_l2", "ten_seeds_linf_gain_pct"),
+        "median": med,
+        "rows": rows,
+    }
 
 
 def response(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
@@ -453,11 +558,12 @@ def dither(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     """Parse, run the study, print JSON."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=["transfer", "loop", "response", "dither", "repeat", "ideal"])
+    p.add_argument("what", choices=["transfer", "loop", "draws", "response", "dither", "repeat", "ideal"])
     p.add_argument("part")
     p.add_argument("--amax", type=float, required=True)
     p.add_argument("--seeds", type=int, default=10, help="seeds: transfer mean output, loop final check, ideal floor")
     p.add_argument("--rounds", type=int, default=1, help="transfer: updates")
+    p.add_argument("--draws", type=int, default=20, help="draws: refine's seeds 0 to DRAWS - 1")
     p.add_argument("--trials", type=int, default=3, help="loop: as precomp refine --trials; repeat: updates")
     p.add_argument("--seed", type=int, default=0, help="loop: as precomp refine --seed; repeat: every run's")
     p.add_argument("--update", choices=["gauss_newton", "stage2", "lti"], default="gauss_newton")
@@ -476,6 +582,14 @@ def main(argv: list[str] | None = None) -> int:
         help="gauss_newton: the step through the trials' secant gain, smoothed over SIGMA samples",
     )
     p.add_argument("--secant-lambda-um", type=float, default=1.0, help="--secant-gain: its shrinkage to 1, µm")
+    p.add_argument(
+        "--response-fir",
+        type=int,
+        metavar="HALF",
+        help="gauss_newton: the step through the trials' "
+        "measured response to the predicted change, two FIRs of lags -HALF..HALF (moving / resting axis)",
+    )
+    p.add_argument("--response-lambda", type=float, default=0.1, help="--response-fir: its shrinkage to the identity")
     p.add_argument("--step-schedule", metavar="B1,B2,...", help="gauss_newton: update k's step B_k")
     p.add_argument("--start-memory-s", type=float, default=0.0, help="gauss_newton: memory 0 after axis starts, s")
     p.add_argument("--start-step", type=float, help="gauss_newton: the step share after axis starts inside the contour")
@@ -493,6 +607,7 @@ def main(argv: list[str] | None = None) -> int:
     studies = {
         "transfer": transfer,
         "loop": loop,
+        "draws": draws,
         "response": response,
         "dither": dither,
         "repeat": repeat,
