@@ -433,8 +433,7 @@ def draws(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     L2_X, LINF_PCT = 1.3, 85.0
     rows = []
     for seed in range(args.draws):
-        args.seed = seed
-        out = loop(args, s)
+        out = loop(argparse.Namespace(**{**vars(args), "seed": seed}), s)
         fin, ten, fl = out["final"], out["final_on_seeds"], out["floor"]["l2_um"]
         base = out["baseline"]["linf_um"]
         rows.append({
