@@ -228,23 +228,15 @@ def with_start_step(ilc: Any, share: float, window_s: float = 0.1) -> None:
 def with_tangential_weight(ilc: Any, weight: float) -> None:
     """Patch ``ilc`` (an AnnILC, gauss_newton, target time_law) so that its error's component along the path weighs
     ``weight`` (``--tangential-weight``); the step is ``[ilc] step`` throughout."""
-    from precomp.optimize.ilc import dense_jacobian, gauss_newton_step
     from precomp.optimize.stage2 import normals
 
     n = normals(ilc.start.alpha)
     t = np.column_stack([n[:, 1], -n[:, 0]])
 
     def gauss_newton(corrected: Any, r_k: np.ndarray, latest_m: np.ndarray) -> np.ndarray:
-        cfg = ilc.settings.ilc
         e = ilc.start.target - predict(corrected, r_k)
         e = n * np.sum(n * e, axis=1, keepdims=True) + weight * t * np.sum(t * e, axis=1, keepdims=True)
-        dr = np.column_stack(
-            [
-                gauss_newton_step(dense_jacobian(m, r_k[:, a]), e[:, a], cfg.weight_input)
-                for a, m in enumerate(corrected)
-            ]
-        )
-        return r_k + cfg.step * ilc.q(dr)
+        return r_k + ilc.settings.ilc.step * ilc.q(ilc.direction(corrected, r_k, e))
 
     ilc._gauss_newton = gauss_newton
 

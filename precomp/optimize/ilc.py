@@ -549,16 +549,19 @@ class AnnILC:
         cfg = self.settings.ilc
         y = predict(corrected, r_k)
         e = contour_error(y, self.problem.contour) if cfg.target == "contour" else self.start.target - y
-        dr = np.column_stack(
-            [
-                gauss_newton_step(dense_jacobian(m, r_k[:, a]), e[:, a], cfg.weight_input)
-                for a, m in enumerate(corrected)
-            ]
-        )
+        dr = self.direction(corrected, r_k, e)
         out = np.flatnonzero(deviation(latest_m, self.problem.contour) > self.problem.tol_m)
         w = influence_window(out, r_k.shape[0], self.problem.rate_hz, self.settings.trials.influence_s)
         beta = cfg.step + (cfg.out_of_tolerance_step - cfg.step) * w[:, None] * self.moving
         return r_k + beta * self.q(dr)
+
+    def direction(self, corrected: Sequence[CorrectedModel], r_k: np.ndarray, e: np.ndarray) -> np.ndarray:
+        """The Gauss-Newton change of r (N × 2, m) that moves the corrected models' output at r_k by e (N × 2, m),
+        each axis through its own ANN's Jacobian, before the filter and the step."""
+        w = self.settings.ilc.weight_input
+        return np.column_stack(
+            [gauss_newton_step(dense_jacobian(m, r_k[:, a]), e[:, a], w) for a, m in enumerate(corrected)]
+        )
 
 
 def dense_jacobian(model: Any, r: np.ndarray) -> np.ndarray:
