@@ -198,3 +198,96 @@ def plot_refinement(report: dict[str, Any], path: str | Path, title: str = "") -
     fig.tight_layout()
     save_figure(fig, path)
     plt.close(fig)
+
+
+def plot_model_errors(
+    report: dict[str, Any],
+    series: dict[str, dict[str, dict[str, np.ndarray]]],
+    curves: dict[str, list[list[list[float]]]],
+    path: str | Path,
+    title: str = "",
+) -> None:
+    """How good a machine's models are and where they err (``precomp validate-models`` / ``learn --plot``).
+
+    Top: each axis's learning curves, validation and training RMS (µm) against epoch, one line per network, a dot at
+    the epoch whose weights were kept (``curves``: per axis, each network's ``[epoch, train, validation]`` rows,
+    ``metadata.json``'s ``curve``).
+    Middle: the ANN's and the LTI model's error std (µm) on each test part's baseline per a_max (``report["parts"]``).
+    Bottom: the baseline where the ANN errs most, its error (µm) against time per axis, with the setpoints' path
+    speed (mm/s) behind (``series``: :func:`precomp.ident.validate.geometry_baselines`' ``"series"``).
+    """
+    plt = _pyplot()
+    axes_names = list(report["validation"]["ann"])
+    fig = plt.figure(figsize=(13, 11))
+    grid = fig.add_gridspec(3, len(axes_names), height_ratios=[1, 1, 1.2])
+    try:
+        for i, axis in enumerate(axes_names):
+            ax = fig.add_subplot(grid[0, i])
+            nets = curves.get(axis, [])
+            for k, curve in enumerate(c for c in nets if c):
+                rows = np.asarray(curve, dtype=float)
+                label = "network" if k == 0 else f"member {k}"
+                ax.plot(rows[:, 0] + 1, rows[:, 2], "-", color=f"C{k}", label=f"{label}: validation")
+                ax.plot(rows[:, 0] + 1, rows[:, 1], "--", color=f"C{k}", lw=0.8, label=f"{label}: training")
+                best = int(np.argmin(rows[:, 2]))  # the weights kept (early stopping)
+                ax.plot(rows[best, 0] + 1, rows[best, 2], "o", color=f"C{k}", ms=4)
+            ax.set(xlabel="epoch", ylabel="RMS error (µm)", title=f"{axis}: learning curves")
+            if not any(nets):
+                ax.text(0.5, 0.5, "no learning curve recorded\n(models trained before it was)", ha="center",
+                        va="center", transform=ax.transAxes)  # fmt: skip
+                ax.set(xticks=[], yticks=[])
+                continue
+            ax.set_yscale("log")
+            ax.legend(fontsize=7)
+            ax.grid(True, lw=0.3)
+        _error_bars(fig, grid, report, axes_names)
+        _worst_baseline(fig.add_subplot(grid[2, :]), report, series, axes_names)
+        if title:
+            fig.suptitle(title)
+        fig.tight_layout()
+        save_figure(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def _error_bars(fig: Any, grid: Any, report: dict[str, Any], axes_names: list[str]) -> None:
+    """The middle row of :func:`plot_model_errors`: error std per part and a_max, ANN beside LTI, per axis."""
+    cells = [(part, key) for part, by_key in report.get("parts", {}).items() for key in by_key]
+    for i, axis in enumerate(axes_names):
+        ax = fig.add_subplot(grid[1, i])
+        x = np.arange(len(cells))
+        for j, (model, colour) in enumerate((("ann", "C0"), ("lti", "C7"))):
+            std = [report["parts"][p][k].get(model, {}).get(axis, {}).get("std_um", np.nan) for p, k in cells]
+            ax.bar(x + (j - 0.5) * 0.4, std, 0.4, color=colour, label=model.upper())
+        ax.set_xticks(x, [f"{p}\na_max {k}" for p, k in cells], fontsize=7, rotation=90)
+        ax.set(ylabel="error std (µm)", title=f"{axis}: on the test parts' baselines")
+        ax.set_yscale("log")
+        ax.grid(True, axis="y", lw=0.3)
+        ax.legend(fontsize=7)
+
+
+def _worst_baseline(ax: Any, report: dict[str, Any], series: dict[str, Any], axes_names: list[str]) -> None:
+    """The bottom row of :func:`plot_model_errors`: the baseline with the largest ANN error std, sample by sample."""
+    if not series:
+        ax.text(0.5, 0.5, "no part baselines (a machine precomp cannot run)", ha="center", va="center",
+                transform=ax.transAxes)  # fmt: skip
+        ax.set_axis_off()
+        return
+    part, key = max(
+        ((p, k) for p, by_key in series.items() for k in by_key),
+        key=lambda pk: float(np.std(series[pk[0]][pk[1]]["ann"], axis=0).max()),
+    )
+    cell = series[part][key]
+    t = cell["t_s"] - cell["t_s"][0]
+    back = ax.twinx()
+    back.fill_between(t, cell["speed_m_s"] * 1e3, color="0.9", step="mid")
+    back.set_ylim(bottom=0)
+    back.set_ylabel("setpoint path speed (mm/s)", color="0.5")
+    ax.set_zorder(back.get_zorder() + 1)
+    ax.patch.set_visible(False)
+    for i, axis in enumerate(axes_names):
+        ax.plot(t, cell["ann"][:, i] * 1e6, color=f"C{i}", lw=1.0, label=f"ANN, {axis}")
+    ax.set(xlabel="time (s)", ylabel="prediction − measurement (µm)",
+           title=f"where the ANN errs most: {part}'s baseline at a_max {key} m/s²")  # fmt: skip
+    ax.grid(True, lw=0.3)
+    ax.legend(fontsize=7, loc="upper right")

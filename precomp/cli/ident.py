@@ -8,10 +8,17 @@ from pathlib import Path
 from typing import Any
 
 from precomp.cli import _common as check
-from precomp.cli._common import print_json
+from precomp.cli._common import PLOT_SUFFIXES, print_json
 from precomp.errors import PrecompError
 from precomp.ident.bundle import ModelBundle
-from precomp.ident.io import default_models_dir, expand_data_paths, machine_info, machine_of_runs, model_metadata
+from precomp.ident.io import (
+    default_models_dir,
+    expand_data_paths,
+    machine_info,
+    machine_of_runs,
+    model_metadata,
+    read_metadata,
+)
 from precomp.ident.lti import SubspaceIdentifier
 from precomp.ident.validate import save_report, validate_models
 from precomp.logs import read_run
@@ -238,6 +245,11 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
         help="also write the report beside the models (DIR/validation.json; learn does so itself): optimize then "
         "prints the models' error on the part baselines next to its prediction",
     )
+    v.add_argument(
+        "--plot",
+        metavar="FILE.png",
+        help="draw the networks' learning curves, the errors per test part and where the ANN errs most",
+    )
     v.add_argument("--no-progress", action="store_true", help="no progress bars")
     v.set_defaults(func=cmd_validate_models)
 
@@ -315,9 +327,14 @@ def cmd_validate_models(args: argparse.Namespace) -> int:
     """``precomp validate-models [--json]``."""
     if args.models is not None and not args.models.is_dir():
         raise PrecompError(f"--models: {args.models}: no such model folder")
+    check.output_file(args.plot, "--plot", PLOT_SUFFIXES)
     folder = args.models or default_models_dir()
     machine, _ = ModelBundle.load_with_machine(folder, args.machine, require_lti=False)
-    report = validate_models(folder, machine=machine, data=args.data, progress=not args.no_progress)
+    report = validate_models(
+        folder, machine=machine, data=args.data, progress=not args.no_progress, series=bool(args.plot)
+    )
+    if args.plot:
+        plot_models(report.pop("series"), report, folder, args.plot)
     if args.save:
         save_report(folder, report)
     if args.json:
@@ -326,6 +343,15 @@ def cmd_validate_models(args: argparse.Namespace) -> int:
     print(f"models: {folder}  machine {report['machine']['machine']}")
     print_error_tables(report)
     return 0
+
+
+def plot_models(series: dict[str, Any], report: dict[str, Any], folder: Path, path: str) -> None:
+    """``--plot``: the models of ``folder`` as :func:`precomp.plots.plot_model_errors` draws them."""
+    from precomp.ident.ann import learning_curves
+    from precomp.plots import plot_model_errors  # matplotlib: only when asked
+
+    curves = learning_curves(read_metadata(Path(folder) / "metadata.json"))
+    plot_model_errors(report, series, curves, path, title=f"models {folder}: machine {report['machine']['machine']}")
 
 
 def print_error_tables(report: dict[str, Any]) -> None:
@@ -390,6 +416,11 @@ def _register_learn(sub: argparse._SubParsersAction) -> None:
         "keeps stage 1 faster)",
     )
     check.add_excite_option(p)
+    p.add_argument(
+        "--plot",
+        metavar="FILE.png",
+        help="draw the networks' learning curves, the errors per test part and where the ANN errs most",
+    )
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress lines or bars")
     p.set_defaults(func=cmd_learn)
@@ -405,6 +436,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
     check.workers(args.workers)
     check.at_least(args.members, 1, "--members")
     check.at_least(args.order, 1, "--order")
+    check.output_file(args.plot, "--plot", PLOT_SUFFIXES)
     machine = load_machine(args.machine or "xy_linear_motor")
     excite = check.excite_settings(args.excite)
 
@@ -425,7 +457,10 @@ def cmd_learn(args: argparse.Namespace) -> int:
         excite=excite,
         members=args.members,
         order=args.order,
+        series=bool(args.plot),
     )
+    if args.plot:
+        plot_models(report.pop("series"), report, args.output, args.plot)
     if args.json:
         print_json(report)
         return 0

@@ -1416,6 +1416,7 @@ def save_models(
                 "from": model.meta.get("periodic_from", "given"),
             },
             "direction_velocity_m_s": list(model.direction.velocity_m_s),
+            "curve": learning_curve(model),
         }
     meta = {
         **common,
@@ -1429,6 +1430,23 @@ def save_models(
     }
     write_metadata(out / "metadata.json", meta)
     return meta
+
+
+def learning_curve(model: AxisModel) -> list[list[float]]:
+    """The last training's learning curve for ``metadata.json``: ``[epoch, train RMS, validation RMS]`` per epoch
+    (the errors in µm; ``precomp validate-models --plot`` draws it)."""
+    return [[int(h["epoch"]), round(float(h["train_rms_um"]), 4), round(float(h["val_rms_um"]), 4)]
+            for h in model.history_]  # fmt: skip
+
+
+def learning_curves(meta: dict[str, Any]) -> dict[str, list[list[list[float]]]]:
+    """Per axis of a model folder's ``metadata.json`` (``meta``), each network's learning curve (the folder's own
+    first, then its members'; ``[]`` for one trained before curves were recorded)."""
+    out: dict[str, list[list[list[float]]]] = {}
+    for axis, entry in meta.get("axes", {}).items():
+        nets = [entry, *entry.get("members", [])]
+        out[axis] = [net.get("curve", []) if isinstance(net.get("curve", []), list) else [] for net in nets]
+    return out
 
 
 def member_file(axis: str, k: int) -> str:
@@ -1460,7 +1478,14 @@ def save_members(
             model.meta.update(common, axis=axis)
             checksum = model.save(out / member_file(axis, k))
             entry = {"file": member_file(axis, k), "checksum": checksum, "seed": model.seed}
-            listed.append({**entry, "dataset_hash": common["dataset_hash"], "validation": model.validation_})
+            listed.append(
+                {
+                    **entry,
+                    "dataset_hash": common["dataset_hash"],
+                    "validation": model.validation_,
+                    "curve": learning_curve(model),
+                }
+            )
         meta["axes"][axis]["members"] = listed
     write_metadata(out / "metadata.json", meta)
     return meta

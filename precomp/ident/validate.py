@@ -137,21 +137,32 @@ def baseline_runs(
 
 
 def geometry_baselines(
-    models: ModelBundle, machine: Any, config: ValidationSettings | None = None, progress: bool = True
+    models: ModelBundle,
+    machine: Any,
+    config: ValidationSettings | None = None,
+    progress: bool = True,
+    series: bool = False,
 ) -> dict[str, Any]:
     """(b): both models on the baselines of the test parts at the paper's times, run on ``machine``.
 
     Returns ``{"by_amax": {"1": table, "3": table}, "parts": {name: {"1": table, ...}}}`` where a table
-    is ``{model: {axis: {"mean_um", "std_um"}}}``; "by_amax" pools the five parts.
+    is ``{model: {axis: {"mean_um", "std_um"}}}``; "by_amax" pools the five parts. With ``series`` also
+    ``"series": {name: {"1": {"t_s", "speed_m_s", model: error N × axes (m)}}}``, the errors sample by sample with the
+    setpoints' path speed (numpy arrays, for :func:`precomp.plots.plot_model_errors`; not JSON).
     """
     pooled: dict[str, dict[str, list[np.ndarray]]] = {}
     per_part: dict[str, Any] = {}
+    kept: dict[str, dict[str, dict[str, np.ndarray]]] = {}
     for name, key, seen, run in baseline_runs(machine, config, progress):
         errors = {model: pred - run.measured for model, pred in models.predict(seen).items()}
         per_part.setdefault(name, {})[key] = _table({m: [e] for m, e in errors.items()}, models.axes)
         for model, e in errors.items():
             pooled.setdefault(key, {}).setdefault(model, []).append(e)
-    return {"by_amax": {key: _table(errs, models.axes) for key, errs in pooled.items()}, "parts": per_part}
+        if series:
+            speed = np.linalg.norm(np.diff(seen, axis=0, prepend=seen[:1]), axis=1) * run.reference.rate_hz
+            kept.setdefault(name, {})[key] = {"t_s": run.reference.t, "speed_m_s": speed, **errors}
+    out = {"by_amax": {key: _table(errs, models.axes) for key, errs in pooled.items()}, "parts": per_part}
+    return {**out, "series": kept} if series else out
 
 
 def validate_models(
@@ -159,13 +170,15 @@ def validate_models(
     machine: Any = None,
     data: Sequence[str | Path] | None = None,
     progress: bool = True,
+    series: bool = False,
 ) -> dict[str, Any]:
     """Table 2a: ``{"validation": {"lti", "ann"}, "geometries": {"lti", "ann"}, ...}`` (µm per axis).
 
     ``machine``: a Machine or a machine name/file (default: the machine the models were made for). "validation" needs
     ``data`` (the folders the models were trained from); without it the ANN's figures recorded at
     training time are given and the LTI's are null. "geometries" is a_max 1 (the paper's headline
-    column); "geometries_by_amax" and "parts" hold every cell.
+    column); "geometries_by_amax" and "parts" hold every cell. ``series``: also the part baselines' errors sample by
+    sample (:func:`geometry_baselines`' ``"series"``, not JSON).
     """
     folder = Path(models_dir)
     machine, models = ModelBundle.load_with_machine(folder, machine, require_lti=False)
@@ -182,15 +195,16 @@ def validate_models(
             "ann": {a: {k: m.validation_[k] for k in ("mean_um", "std_um")} for a, m in models.ann.items()},
             "lti": None,
         }
-    geo = geometry_baselines(models, machine, progress=progress)
+    geo = geometry_baselines(models, machine, progress=progress, series=series)
     first = next(iter(geo["by_amax"]))
-    return {
+    report = {
         "validation": validation,
         "geometries": geo["by_amax"][first],
         "geometries_by_amax": geo["by_amax"],
         "parts": geo["parts"],
         "machine": {"machine": machine.name, "preset_hash": machine.preset_hash},
     }
+    return {**report, "series": geo["series"]} if series else report
 
 
 def models_fingerprint(folder: str | Path) -> str:

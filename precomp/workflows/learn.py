@@ -48,6 +48,7 @@ def learn(
     excite: ExciteSettings | None = None,
     members: int = 2,
     order: int | None = None,
+    series: bool = False,
 ) -> dict[str, Any]:
     """Models of ``machine`` in ``out_dir``; returns the identification report.
 
@@ -60,6 +61,8 @@ def learn(
     begun with other settings is refused, a complete one is used as it is. ``members``: networks per axis, from the
     seeds ``seed``, ``seed + 1``, … (an ensemble whose mean the optimizer uses), each within its share of the budget.
     ``order``: the LTI model's state dimension (default: chosen from the data, as ``precomp identify`` chooses it).
+    ``series``: the report also holds the part baselines' errors sample by sample (``"series"``, numpy arrays, as
+    :func:`precomp.ident.validate.geometry_baselines` gives them; not JSON, not saved).
     """
     if members < 1:
         raise PrecompError(f"learn: need at least one network per axis, got {members}", option="members")
@@ -102,7 +105,7 @@ def learn(
     timing["train_s"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     say("validating the models")
-    report = _validate(out, machine, paths, bars)
+    report, kept = _validate(out, machine, paths, bars, series)
     save_report(out, {**report, "machine": {"machine": machine.name, "preset_hash": machine.preset_hash}})
     timing["validate_s"] = time.perf_counter() - t3
     return {
@@ -118,6 +121,7 @@ def learn(
         "workers": workers,
         **report,
         "timing_s": {k: round(v, 2) for k, v in timing.items()},
+        **({"series": kept} if series else {}),
     }
 
 
@@ -196,12 +200,17 @@ def _identify(identifier: SubspaceIdentifier, runs: list, paths: list[Path], out
     }
 
 
-def _validate(folder: Path, machine: Machine, paths: list[Path], bars: bool) -> dict[str, Any]:
+def _validate(
+    folder: Path, machine: Machine, paths: list[Path], bars: bool, series: bool
+) -> tuple[dict[str, Any], dict[str, Any]]:
     """Both models' errors on the ANN's validation split and, where precomp can run the machine, on the test parts'
-    baselines (the keys of ``precomp validate-models --json``)."""
+    baselines (the keys of ``precomp validate-models --json``); and, with ``series``, the baselines' errors sample by
+    sample (else, or on a machine precomp cannot run, empty)."""
     models = ModelBundle.load(folder, machine)
     out: dict[str, Any] = {"validation": validation_split(models, paths, bars)}
+    kept: dict[str, Any] = {}
     if machine.can_run:
-        geo = geometry_baselines(models, machine, progress=bars)
-        out["geometries_by_amax"] = geo["by_amax"]
-    return out
+        geo = geometry_baselines(models, machine, progress=bars, series=series)
+        out["geometries_by_amax"], out["parts"] = geo["by_amax"], geo["parts"]
+        kept = geo.get("series", {})
+    return out, kept

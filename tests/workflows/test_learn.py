@@ -20,6 +20,7 @@ def learned(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("learn") / "models"
     argv = ["learn", "-o", str(out), "--minutes", "0.5", "--budget-min", str(BUDGET_MIN), "--no-progress", "--json"]
     argv += ["--workers", "1"]  # one process: two would spend part of the 15 s budget checked below starting up
+    argv += ["--plot", str(out.parent / "models.png")]
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         assert main(argv) == 0
@@ -42,6 +43,34 @@ def test_learn_writes_models_of_its_machine_and_reports_their_errors(learned: tu
     chosen = report["lti"]["order_selection"]  # the LTI model's order chosen on held-out runs, as saved
     assert report["lti"]["order"] == chosen["chosen"] == models.lti.order
     assert set(chosen["holdout_rms_um"]) == {str(n) for n in chosen["candidates"]} and chosen["holdout_runs"] >= 1
+
+
+def test_learn_records_learning_curves_and_plots_them(learned: tuple[Path, dict]) -> None:
+    """Each network's learning curve is in metadata.json (an epoch per row, the kept weights at the best validation
+    error, which is the error the model reports) and --plot draws it with the errors per part."""
+    from precomp.ident.ann import learning_curves
+    from precomp.ident.io import read_metadata
+
+    out, report = learned
+    meta = read_metadata(out / "metadata.json")
+    curves = learning_curves(meta)
+    assert set(curves) == {"x", "y"} and all(len(nets) == 2 for nets in curves.values())  # the network, a member
+    for axis, entry in meta["axes"].items():
+        for net, curve in zip([entry, *entry["members"]], curves[axis], strict=True):
+            assert [row[0] for row in curve] == list(range(len(curve))) and len(curve) >= 1
+            assert min(row[2] for row in curve) == pytest.approx(net["validation"]["rms_um"], rel=1e-3)
+        assert len(curves[axis][0]) == entry["epochs_run"]
+    assert "series" not in report and set(report["parts"]) >= {"letter_r"}  # JSON only; the per-part errors
+    png = (out.parent / "models.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+
+
+def test_validate_models_plot_needs_a_known_format_before_any_work(tmp_path: Path) -> None:
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        assert main(["validate-models", "--plot", str(tmp_path / "v.txt"), "--no-progress"]) == 2
+    assert "--plot" in err.getvalue() and "unknown format" in err.getvalue()
+    assert not (tmp_path / "v.txt").exists()
 
 
 def test_ensemble_rounds_share_what_is_left_of_the_budget(monkeypatch) -> None:

@@ -1,0 +1,46 @@
+"""``precomp validate-models``: the per-sample errors behind its tables, and the figure drawn from them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from precomp.ident.io import default_models_dir
+from precomp.ident.validate import validate_models
+
+
+@pytest.fixture(scope="module")
+def report() -> dict:
+    """The shipped models' report with the part baselines' errors sample by sample."""
+    return validate_models(default_models_dir(), progress=False, series=True)
+
+
+def test_the_series_are_the_errors_the_tables_summarise(report: dict) -> None:
+    series = report["series"]
+    assert set(series) == set(report["parts"])
+    for part, by_key in series.items():
+        assert set(by_key) == set(report["parts"][part])
+        for key, cell in by_key.items():
+            n = cell["t_s"].size
+            assert cell["speed_m_s"].shape == (n,) and np.all(cell["speed_m_s"] >= 0) and cell["speed_m_s"].max() > 0
+            for model in ("ann", "lti"):
+                assert cell[model].shape == (n, 2)
+                for i, axis in enumerate(("x", "y")):
+                    table = report["parts"][part][key][model][axis]
+                    assert np.std(cell[model][:, i]) * 1e6 == pytest.approx(table["std_um"], rel=1e-9)
+                    assert np.mean(cell[model][:, i]) * 1e6 == pytest.approx(table["mean_um"], rel=1e-9, abs=1e-9)
+
+
+def test_the_figure_is_drawn_with_and_without_curves_or_baselines(report: dict, tmp_path: Path) -> None:
+    from precomp.plots import plot_model_errors
+
+    series = report["series"]
+    curves = {"x": [[[0, 5.0, 6.0], [1, 4.0, 5.5]]], "y": [[]]}  # y: a network without a recorded curve
+    tables = {k: v for k, v in report.items() if k != "series"}
+    for name, kept, drawn in (("full.png", series, curves), ("external.svg", {}, {})):
+        plot_model_errors(tables, kept, drawn, tmp_path / name, title="test")
+    assert (tmp_path / "full.png").read_bytes()[:4] == b"\x89PNG"
+    assert b"<svg" in (tmp_path / "external.svg").read_bytes()[:2000]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["external.svg", "full.png"]  # no temporary left behind
