@@ -27,7 +27,7 @@ import numpy as np
 from precomp import _config
 from precomp.errors import PrecompError
 from precomp.machine.presets import DEFAULT_PRESET, load_preset, preset_limits
-from precomp.timelaw import kinematic_time_law
+from precomp.timelaw import TimeLaw, kinematic_time_law
 from precomp.trajectory import DEFAULT_RATE_HZ, Limits, Trajectory, check_limits
 
 CONFIG_PATH = Path(__file__).with_name("excite.toml")
@@ -226,6 +226,15 @@ class _Builder:
         """A piece of ``duration_s`` whose positions at local times τ are ``position_at(τ)``; it ends at ``end``."""
         tau = self.taus(duration_s)
         self.append(duration_s, position_at(tau) if tau.size else np.empty((0, self.p.size)), end)
+
+    def recent(self, k: int) -> np.ndarray:
+        """The last ``k`` samples so far (fewer at the start), oldest first."""
+        tail: list[np.ndarray] = []
+        for part in reversed(self.parts):
+            tail.insert(0, part[-(k - sum(len(t) for t in tail)) :])
+            if sum(len(t) for t in tail) >= k:
+                break
+        return np.vstack(tail) if tail else np.empty((0, self.p.size))
 
     def hold(self, duration_s: float) -> None:
         """Stay at rest for ``duration_s``."""
@@ -457,7 +466,7 @@ def shapes(
             b.add(move.duration, _sample(move), path[0])
         if timelaw:
             a_law = min(log_uniform(rng, sc.timelaw_acceleration_m_s2), acap)
-            info.update(_traverse_timelaw(b, rng, path, speed, a_law, sc))
+            info.update(_traverse_timelaw(b, rng, path, speed, a_law, sc, lim))
             b.hold(float(rng.uniform(0.05, 0.3)))
         elif sharp:
             _traverse_constant(b, path, speed)
@@ -607,7 +616,13 @@ def _traverse_constant(b: _Builder, path: np.ndarray, speed: float) -> None:
 
 
 def _traverse_timelaw(
-    b: _Builder, rng: np.random.Generator, path: np.ndarray, v_max: float, a_max: float, sc: ShapeSettings
+    b: _Builder,
+    rng: np.random.Generator,
+    path: np.ndarray,
+    v_max: float,
+    a_max: float,
+    sc: ShapeSettings,
+    limits: Limits,
 ) -> dict[str, Any]:
     """Follow ``path`` from rest to rest on its fastest time law under per-axis ``v_max`` (m/s), ``a_max`` (m/s²).
 
@@ -615,32 +630,100 @@ def _traverse_timelaw(
     starts from standstill while the other stops. A smooth random correction (per axis, RMS drawn from
     ``sc.timelaw_correction_m``, Gaussian-smoothed over a time drawn from ``sc.timelaw_correction_s``,
     tapered to zero at both ends) stands in for the small corrections an optimised reference carries.
-    Returns the description entries of the drawn law.
+    Both stay within the machine's ``limits`` on the sample grid. The law holds them at its points
+    (``sc.timelaw_spacing_m`` apart), but where it is slow an interval between two points lasts longer than a
+    sample, and the samples see its change of velocity at once: near rest the sampled acceleration reaches about
+    √(2 a ℓ) / Δt (ℓ the spacing, Δt the sample period), 5 m/s² for a = 1.8 m/s² and ℓ = 50 µm. Where it breaks
+    the limits (machines of low acceleration limits), the law is planned again on points 4× closer (at most
+    ``_REFINEMENTS`` times; a law that cannot be planned there keeps the coarser one) and then, if still needed,
+    played slower (its times stretched, ``stretch`` in the description) until the samples keep within them. Where
+    law and correction together would break them (a 30 µm correction over 2.5 ms alone accelerates by several
+    m/s²), the correction is scaled down until they do not (``correction_share``). On a machine whose limits leave
+    room (every bundled one) none of this happens. Returns the description entries of the drawn law.
     """
 
     seg = np.hypot(*np.diff(path, axis=0).T)
     s_knots = np.concatenate([[0.0], np.cumsum(seg)])
-    n = max(3, math.ceil(s_knots[-1] / float(sc.timelaw_spacing_m)) + 1)
-    s = np.linspace(0.0, s_knots[-1], n)
-    xy = np.column_stack([np.interp(s, s_knots, path[:, i]) for i in range(2)])
-    law = kinematic_time_law(s, xy, a_max, v_max)
+
+    def planned(spacing_m: float) -> tuple[np.ndarray, TimeLaw]:
+        n = max(3, math.ceil(s_knots[-1] / spacing_m) + 1)
+        s = np.linspace(0.0, s_knots[-1], n)
+        xy = np.column_stack([np.interp(s, s_knots, path[:, i]) for i in range(2)])
+        return s, kinematic_time_law(s, xy, a_max, v_max)
+
+    def on_law(tau: np.ndarray) -> np.ndarray:
+        return np.column_stack([np.interp(np.interp(tau, law.t, s), s_knots, path[:, i]) for i in range(2)])
+
+    # the two samples the piece follows on from (rest at the start), and the rest at path[-1] it ends in
+    before = b.recent(2) if b.parts else np.vstack([b.p, b.p])
+
+    def excess(extra: np.ndarray | None = None) -> float:
+        """How far the law's samples (plus ``extra`` on them) exceed the limits, joins included (1: at them)."""
+        piece = on_law(b.taus(law.total_s))
+        piece = piece if extra is None else piece + extra
+        return _excess(np.vstack([before, piece, path[-1:], path[-1:]]), b.rate, limits)
+
+    spacing, stretch = float(sc.timelaw_spacing_m), 1.0
+    s, law = planned(spacing)
+    if excess() > 1.0 + 1e-9:  # check_limits' tolerance: where the law passes, nothing changes
+        for _ in range(_REFINEMENTS):
+            try:
+                finer = planned(spacing / 4)
+            except PrecompError:  # the law's own repairs give up on so many points: keep the coarser one
+                break
+            spacing, (s, law) = spacing / 4, finer
+            if excess() <= _MARGIN:
+                break
+        for _ in range(_STRETCHES):  # slower: the velocity jumps the samples see shrink with the stretch
+            if (over := excess()) <= _MARGIN:
+                break
+            factor = over / _MARGIN * 1.01
+            stretch *= factor
+            law = TimeLaw(s=law.s, t=law.t * factor, dtau=law.dtau * factor, speed=law.speed / factor)
     rms = log_uniform(rng, sc.timelaw_correction_m)
     width = log_uniform(rng, sc.timelaw_correction_s)
     n_samples = math.floor(law.total_s * b.rate) + 1
     correction = smooth_noise(rng, n_samples, width * b.rate, rms)
 
-    def at(tau: np.ndarray) -> np.ndarray:
-        pos = np.column_stack([np.interp(np.interp(tau, law.t, s), s_knots, path[:, i]) for i in range(2)])
-        k = np.clip(np.rint(tau * b.rate).astype(int), 0, n_samples - 1)
-        return pos + correction[k]
+    def of_correction(tau: np.ndarray) -> np.ndarray:
+        return correction[np.clip(np.rint(tau * b.rate).astype(int), 0, n_samples - 1)]
 
-    b.add(law.total_s, at, path[-1])
+    share = 1.0
+    if excess(of_correction(b.taus(law.total_s))) > 1.0 + 1e-9:  # the largest share within the margin, to 0.1 %
+        lo, hi = 0.0, 1.0
+        while hi - lo > 1e-3:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if excess(mid * of_correction(b.taus(law.total_s))) <= _MARGIN else (lo, mid)
+        share = lo
+    correction = correction * share
+    b.add(law.total_s, lambda tau: on_law(tau) + of_correction(tau), path[-1])
     return {
         "time_law": "fastest",
         "acceleration_m_s2": round(a_max, 6),
-        "correction_rms_m": float(f"{rms:.3g}"),
+        **({"spacing_m": spacing} if spacing != sc.timelaw_spacing_m else {}),
+        **({"stretch": round(stretch, 6)} if stretch != 1.0 else {}),
+        "correction_rms_m": float(f"{rms * share:.3g}"),
         "correction_s": round(width, 6),
+        **({"correction_share": round(share, 6)} if share < 1.0 else {}),
     }
+
+
+#: times :func:`_traverse_timelaw` plans a law again on 4× closer points before it plays it slower (50 → 12.5 µm:
+#: on 3 µm the law took minutes per 20 min of excitation and its repairs sometimes gave up), and the share of the
+#: limits a law or correction it had to change is brought within
+_REFINEMENTS = 1
+_MARGIN = 0.99
+#: stretches at most (each by the excess it found: one is usually enough; excitation that still breaks a limit is
+#: refused at the end)
+_STRETCHES = 20
+
+
+def _excess(positions: np.ndarray, rate_hz: float, limits: Limits) -> float:
+    """The largest ratio of ``positions``' (N ≥ 3 × axes, m, on a grid of ``rate_hz``) velocity or acceleration to
+    the ``limits`` (the finite differences of :func:`precomp.trajectory.derivatives`, over these samples alone)."""
+    vel = np.diff(positions, axis=0) * rate_hz
+    acc = np.diff(vel, axis=0) * rate_hz
+    return float(max(np.max(np.abs(vel) / limits.velocity_m_s), np.max(np.abs(acc) / limits.acceleration_m_s2)))
 
 
 def smooth_noise(rng: np.random.Generator, n: int, width_samples: float, rms: float) -> np.ndarray:

@@ -98,6 +98,25 @@ def test_excitation_respects_tighter_limits() -> None:
         assert np.abs(acc).max() <= 2.0 and np.abs(vel).max() <= 0.2
 
 
+def test_timelaw_shapes_keep_the_limits_of_a_slow_machine() -> None:
+    """On a machine of low limits the fastest time law, sampled, would accelerate beyond them where it is slow (its
+    points last longer than a sample there) and its correction alone could: each is planned on closer points,
+    played slower or scaled down until the samples keep within them; the shapes still stop at their corners."""
+    changed = 0
+    for v_max, a_max in ((0.05, 1.0), (0.1, 2.0), (0.3, 8.0)):
+        slow = Limits.from_values([[0.0, 0.06], [0.0, 0.05]], v_max, a_max)
+        for seed in range(3):
+            traj = timelaw_shapes(np.random.default_rng(seed), 6.0, slow)
+            assert check_limits(traj, slow) == []
+            drawn = traj.meta["shapes"]
+            assert all(d["time_law"] == "fastest" for d in drawn)
+            changed += sum(any(k in d for k in ("spacing_m", "stretch", "correction_share")) for d in drawn)
+            vel, _ = derivatives(traj)
+            speed = np.hypot(*vel.T)
+            assert speed.max() > 0.3 * v_max  # not crawling: the law still runs near the machine's speed
+    assert changed > 0  # the low limits made the adjustments happen (the bundled machines never need them)
+
+
 def test_only_sharp_shapes_exceed_the_acceleration_limit() -> None:
     """Constant-speed shapes (baseline-like) may make the limiter act; nothing else does, velocity never."""
     margin = load_config().workspace_margin_m
