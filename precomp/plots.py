@@ -255,12 +255,19 @@ def _error_bars(fig: Any, grid: Any, report: dict[str, Any], axes_names: list[st
     cells = [(part, key) for part, by_key in report.get("parts", {}).items() for key in by_key]
     for i, axis in enumerate(axes_names):
         ax = fig.add_subplot(grid[1, i])
+        if not cells:
+            ax.text(0.5, 0.5, "no part baselines (a machine precomp cannot run)", ha="center", va="center",
+                    transform=ax.transAxes)  # fmt: skip
+            ax.set_axis_off()
+            continue
         x = np.arange(len(cells))
         for j, (model, colour) in enumerate((("ann", "C0"), ("lti", "C7"))):
             std = [report["parts"][p][k].get(model, {}).get(axis, {}).get("std_um", np.nan) for p, k in cells]
             ax.bar(x + (j - 0.5) * 0.4, std, 0.4, color=colour, label=model.upper())
         ax.set_xticks(x, [f"{p}\na_max {k}" for p, k in cells], fontsize=7, rotation=90)
-        ax.set(ylabel="error std (µm)", title=f"{axis}: on the test parts' baselines")
+        skipped = ", ".join(report.get("parts_skipped", {}))
+        title = f"{axis}: on the test parts' baselines" + (f" (not on {skipped}: too large)" if skipped else "")
+        ax.set(ylabel="error std (µm)", title=title)
         ax.set_yscale("log")
         ax.grid(True, axis="y", lw=0.3)
         ax.legend(fontsize=7)

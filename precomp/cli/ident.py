@@ -333,15 +333,16 @@ def cmd_validate_models(args: argparse.Namespace) -> int:
     report = validate_models(
         folder, machine=machine, data=args.data, progress=not args.no_progress, series=bool(args.plot)
     )
-    if args.plot:
-        plot_models(report.pop("series"), report, folder, args.plot)
+    series = report.pop("series", {})
     if args.save:
         save_report(folder, report)
     if args.json:
         print_json(report)
-        return 0
-    print(f"models: {folder}  machine {report['machine']['machine']}")
-    print_error_tables(report)
+    else:
+        print(f"models: {folder}  machine {report['machine']['machine']}")
+        print_error_tables(report)
+    if args.plot:  # last: the report is out whatever happens to the figure
+        plot_models(series, report, folder, args.plot)
     return 0
 
 
@@ -368,6 +369,8 @@ def print_error_tables(report: dict[str, Any]) -> None:
                 f"{a}: mean {s['mean_um']:+8.2f} std {s['std_um']:8.2f} um" for a, s in table[model].items()
             )
             print(f"  {model}: {cells}")
+    for name, why in report.get("parts_skipped", {}).items():
+        print(f"not measured on {name}: {why}")
 
 
 # --------------------------------------------------------------------------- learn (all of the above at once)
@@ -459,13 +462,20 @@ def cmd_learn(args: argparse.Namespace) -> int:
         order=args.order,
         series=bool(args.plot),
     )
-    if args.plot:
-        plot_models(report.pop("series"), report, args.output, args.plot)
+    series = report.pop("series", {})
     if args.json:
         print_json(report)
-        return 0
+    else:
+        print_learn_report(report, machine.name)
+    if args.plot:  # last: the report is out (and saved) whatever happens to the figure
+        plot_models(series, report, args.output, args.plot)
+    return 0
+
+
+def print_learn_report(report: dict[str, Any], machine: str) -> None:
+    """``learn``'s report as text: the data, the LTI model, the error tables, where the time went."""
     print(
-        f"models: {report['models']}  machine {machine.name}, {report['runs']} runs, {report['minutes']:g} min, "
+        f"models: {report['models']}  machine {machine}, {report['runs']} runs, {report['minutes']:g} min, "
         f"{report['members']} network(s) per axis, {report['workers']} process(es)"
     )
     lti = ", ".join(f"{a} {v:.2f}" for a, v in report["lti"]["rms_um"].items())
@@ -474,4 +484,3 @@ def cmd_learn(args: argparse.Namespace) -> int:
         print("  " + order_line(report["lti"]["order_selection"]))
     print_error_tables(report)
     print("time: " + ", ".join(f"{k} {v:.0f}" for k, v in report["timing_s"].items()))
-    return 0

@@ -112,10 +112,27 @@ def validation_split(
     return _table(errors, models.axes)
 
 
+def test_parts(machine: Any, config: ValidationSettings | None = None) -> tuple[dict[str, Any], dict[str, str]]:
+    """The test parts of the config placed in ``machine``'s workspace (name → Part), and those that do not fit it
+    (name → why, one line): a small stage cannot trace the 150 mm airfoil, and its models are measured on the rest."""
+    cfg = (config if config is not None else load_config()).geometries
+    fits, skipped = {}, {}
+    for name in cfg.times_s:
+        path = bundled_geometry(name)
+        if path is None:
+            raise PrecompError(f"bundled geometry {name} not found")
+        try:
+            fits[name] = load_part(path, limits=machine.limits)
+        except PrecompError as err:
+            skipped[name] = str(err)
+    return fits, skipped
+
+
 def baseline_runs(
-    machine: Any, config: ValidationSettings | None = None, progress: bool = True
+    machine: Any, config: ValidationSettings | None = None, progress: bool = True, parts: dict[str, Any] | None = None
 ) -> Iterator[tuple[str, str, np.ndarray, Any]]:
-    """(b)'s cells: ``(part, a_max key, setpoints N × axes (m), Run)`` for each test part and a_max of the config.
+    """(b)'s cells: ``(part, a_max key, setpoints N × axes (m), Run)`` for each test part that fits the machine's
+    workspace (:func:`test_parts`, or the ``parts`` given from it) and a_max of the config.
 
     Each part's baseline at the paper's time runs on ``machine`` with a fixed seed per cell; the setpoints are
     what the closed loop saw (after the machine's limiter, with ``use_limited_setpoints``), the models' input.
@@ -124,13 +141,11 @@ def baseline_runs(
 
     cfg = (config if config is not None else load_config()).geometries
     amaxes = [float(a) for a in cfg.amax_m_s2]
-    parts = list(cfg.times_s)
-    cells = [(k, name, j) for k, name in enumerate(parts) for j in range(len(amaxes))]
+    parts = parts if parts is not None else test_parts(machine, config)[0]
+    names = list(cfg.times_s)
+    cells = [(k, name, j) for k, name in enumerate(names) if name in parts for j in range(len(amaxes))]
     for k, name, j in tqdm(cells, desc="geometries", file=sys.stderr, disable=not progress):
-        path = bundled_geometry(name)
-        if path is None:
-            raise PrecompError(f"bundled geometry {name} not found")
-        ref = baseline(load_part(path, limits=machine.limits).outer, float(cfg.times_s[name][j]))
+        ref = baseline(parts[name].outer, float(cfg.times_s[name][j]))
         run = machine.run(ref, seed=int(cfg.seed) + 10 * k + j)
         seen = machine.limit(ref)[0] if cfg.use_limited_setpoints and hasattr(machine, "limit") else ref.r
         yield name, f"{amaxes[j]:g}", seen, run
@@ -146,14 +161,16 @@ def geometry_baselines(
     """(b): both models on the baselines of the test parts at the paper's times, run on ``machine``.
 
     Returns ``{"by_amax": {"1": table, "3": table}, "parts": {name: {"1": table, ...}}}`` where a table
-    is ``{model: {axis: {"mean_um", "std_um"}}}``; "by_amax" pools the five parts. With ``series`` also
+    is ``{model: {axis: {"mean_um", "std_um"}}}``; "by_amax" pools the five parts (those that fit the workspace:
+    ``"skipped"`` names the others, each with why; none fits: ``by_amax`` is empty). With ``series`` also
     ``"series": {name: {"1": {"t_s", "speed_m_s", model: error N × axes (m)}}}``, the errors sample by sample with the
     setpoints' path speed (numpy arrays, for :func:`precomp.plots.plot_model_errors`; not JSON).
     """
     pooled: dict[str, dict[str, list[np.ndarray]]] = {}
     per_part: dict[str, Any] = {}
     kept: dict[str, dict[str, dict[str, np.ndarray]]] = {}
-    for name, key, seen, run in baseline_runs(machine, config, progress):
+    parts, skipped = test_parts(machine, config)
+    for name, key, seen, run in baseline_runs(machine, config, progress, parts):
         errors = {model: pred - run.measured for model, pred in models.predict(seen).items()}
         per_part.setdefault(name, {})[key] = _table({m: [e] for m, e in errors.items()}, models.axes)
         for model, e in errors.items():
@@ -162,6 +179,7 @@ def geometry_baselines(
             speed = np.linalg.norm(np.diff(seen, axis=0, prepend=seen[:1]), axis=1) * run.reference.rate_hz
             kept.setdefault(name, {})[key] = {"t_s": run.reference.t, "speed_m_s": speed, **errors}
     out = {"by_amax": {key: _table(errs, models.axes) for key, errs in pooled.items()}, "parts": per_part}
+    out.update({"skipped": skipped} if skipped else {})
     return {**out, "series": kept} if series else out
 
 
@@ -196,12 +214,13 @@ def validate_models(
             "lti": None,
         }
     geo = geometry_baselines(models, machine, progress=progress, series=series)
-    first = next(iter(geo["by_amax"]))
+    first = next(iter(geo["by_amax"]), None)
     report = {
         "validation": validation,
-        "geometries": geo["by_amax"][first],
+        "geometries": geo["by_amax"][first] if first is not None else None,
         "geometries_by_amax": geo["by_amax"],
         "parts": geo["parts"],
+        **({"parts_skipped": geo["skipped"]} if "skipped" in geo else {}),
         "machine": {"machine": machine.name, "preset_hash": machine.preset_hash},
     }
     return {**report, "series": geo["series"]} if series else report

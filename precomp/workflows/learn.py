@@ -212,5 +212,6 @@ def _validate(
     if machine.can_run:
         geo = geometry_baselines(models, machine, progress=bars, series=series)
         out["geometries_by_amax"], out["parts"] = geo["by_amax"], geo["parts"]
+        out.update({"parts_skipped": geo["skipped"]} if "skipped" in geo else {})
         kept = geo.get("series", {})
     return out, kept
