@@ -183,7 +183,7 @@ def plot_refinement(report: dict[str, Any], path: str | Path, title: str = "") -
         for ax, key in zip(axes, ("l1_um", "l2_um", "linf_um"), strict=True):
             vals = [t["measured"][key] for t in rep["trials"]] + [rep["final"]["measured"][key]]
             ax.plot(k, vals, "o-", color=colour, label=f"{name} trials" if name else "trials")
-            if "floor" in rep:
+            if "floor" in rep and rep["floor"][key] >= 1e-3:  # µm; none (a machine that repeats exactly): no line
                 ax.axhline(rep["floor"][key], color=colour, ls=":", lw=1.0, label=f"{name} floor".strip())
     first = next(iter(reports.values()))
     for ax, key, label in zip(axes, ("l1_um", "l2_um", "linf_um"), ("L1", "L2", "L∞"), strict=True):

@@ -14,7 +14,14 @@ from precomp.ident.bundle import ModelBundle
 from precomp.optimize.ilc import METHODS
 from precomp.optimize.problem import ContourProblem
 from precomp.trajectory import Limits
-from precomp.workflows.refine import RefineResult, next_reference, refine, start_external, times_floor
+from precomp.workflows.refine import (
+    FLOOR_RESOLUTION_M,
+    RefineResult,
+    next_reference,
+    refine,
+    start_external,
+    times_floor,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -145,11 +152,14 @@ def _print_table(result: RefineResult, written: str | None) -> None:
     pct = [t["improvement_pct"] for t in report["trials"]] + [report["final"]["improvement_pct"]]
     for (label, m, note), imp in zip(rows, pct, strict=True):
         x = times_floor(m, f)
+        ratios = " / ".join("-" if x[k] is None else f"{x[k]:.2f}" for k in ("l1", "l2", "linf"))
         print(
             f"  {label:<9} L1 {m.l1_m * 1e6:.2f}  L2 {m.l2_m * 1e6:.2f}  L∞ {m.linf_m * 1e6:.2f} µm  "
-            f"(× floor {x['l1']:.2f} / {x['l2']:.2f} / {x['linf']:.2f}; "
+            f"(× floor {ratios}; "
             f"improvement {imp['l1']:.1f} / {imp['l2']:.1f} / {imp['linf']:.1f} %)" + (f"  [{note}]" if note else "")
         )
+    if f.linf_m < FLOOR_RESOLUTION_M:
+        print("  (the machine repeats itself exactly: no run-to-run floor to compare with, × floor is '-')")
     if written:
         print(f"wrote {written}")
     for note in result.notes:

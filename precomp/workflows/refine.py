@@ -173,9 +173,20 @@ def play(machine: Any, program: Program, seed: int) -> np.ndarray:
 # --------------------------------------------------------------------------- results
 
 
-def times_floor(measured: ContourMetrics, fl: ContourMetrics) -> dict[str, float]:
-    """measured / floor in L1, L2, L∞."""
-    return {"l1": measured.l1_m / fl.l1_m, "l2": measured.l2_m / fl.l2_m, "linf": measured.linf_m / fl.linf_m}
+#: a floor below this (m) is none: the machine repeats itself exactly (a simulated one without run-to-run variation:
+#: its floor is float64 round-off, ~1e-18 m), and "× floor" means nothing there
+FLOOR_RESOLUTION_M = 1e-9
+
+
+def times_floor(measured: ContourMetrics, fl: ContourMetrics) -> dict[str, float | None]:
+    """measured / floor in L1, L2, L∞; None where the floor is below ``FLOOR_RESOLUTION_M`` (no run-to-run
+    variation to compare with)."""
+
+    def ratio(m: float, f: float) -> float | None:
+        return m / f if f >= FLOOR_RESOLUTION_M else None
+
+    return {"l1": ratio(measured.l1_m, fl.l1_m), "l2": ratio(measured.l2_m, fl.l2_m),
+            "linf": ratio(measured.linf_m, fl.linf_m)}  # fmt: skip
 
 
 @dataclass
@@ -217,7 +228,8 @@ class RefineResult:
 
     def to_json(self) -> dict[str, Any]:
         """``{"floor", "baseline", "trials": [{"trial", "measured", "improvement_pct"}], "final": {"measured",
-        "improvement_pct", "x_floor": {"l2", "linf"}}}`` (µm, %)."""
+        "improvement_pct", "x_floor": {"l2", "linf"}}}`` (µm, %; ``x_floor`` null on a machine without run-to-run
+        variation)."""
         x = times_floor(self.final, self.floor)
         return {
             "floor": self.floor.norms_um(),

@@ -70,6 +70,25 @@ def test_the_floor_of_a_noise_free_machine_is_zero(problem) -> None:
         wf.floor(Exact(), ref, problem.contour, [0])
 
 
+def test_on_a_machine_that_repeats_exactly_times_the_floor_is_none(bundle, problem, capsys) -> None:
+    """Without run-to-run variation the floor is float round-off (~1e-18 m): "× floor" is null in the JSON (which
+    stays valid JSON) and '-' in the table, not a ratio of 1e12."""
+    from precomp.cli.refine import _print_table
+    from precomp.machine.presets import load_preset
+    from precomp.machine.simulated_stage import SimulatedStage, preset_without
+
+    _, models = bundle
+    exact = SimulatedStage(preset_without(load_preset("xy_linear_motor"), "variation"))
+    result = wf.refine(problem, exact, models, 1, seed0=0)
+    assert result.floor.linf_m < wf.FLOOR_RESOLUTION_M
+    out = result.to_json()
+    assert out["final"]["x_floor"] == {"l2": None, "linf": None} and out["final"]["measured"]["l2_um"] > 0
+    json.loads(json.dumps(out, allow_nan=False))
+    _print_table(result, None)
+    text = capsys.readouterr().out
+    assert "× floor - / - / -" in text and "repeats itself exactly" in text
+
+
 @pytest.mark.parametrize("method", ["lti", "ann"])
 def test_refine_reports_the_issues_shape_and_keeps_the_limits(bundle, problem, method) -> None:
     machine, models = bundle
