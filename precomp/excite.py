@@ -644,38 +644,30 @@ def _traverse_timelaw(
 
     seg = np.hypot(*np.diff(path, axis=0).T)
     s_knots = np.concatenate([[0.0], np.cumsum(seg)])
-
-    def planned(spacing_m: float) -> tuple[np.ndarray, TimeLaw]:
-        n = max(3, math.ceil(s_knots[-1] / spacing_m) + 1)
-        s = np.linspace(0.0, s_knots[-1], n)
-        xy = np.column_stack([np.interp(s, s_knots, path[:, i]) for i in range(2)])
-        return s, kinematic_time_law(s, xy, a_max, v_max)
-
-    def on_law(tau: np.ndarray) -> np.ndarray:
-        return np.column_stack([np.interp(np.interp(tau, law.t, s), s_knots, path[:, i]) for i in range(2)])
-
-    # the two samples the piece follows on from (rest at the start), and the rest at path[-1] it ends in
+    # the two samples the piece follows on from (rest at the start) and the rest at path[-1] it ends in (a hold)
     before = b.recent(2) if b.parts else np.vstack([b.p, b.p])
+    after = np.vstack([path[-1], path[-1]])
 
-    def excess(extra: np.ndarray | None = None) -> float:
-        """How far the law's samples (plus ``extra`` on them) exceed the limits, joins included (1: at them)."""
-        piece = on_law(b.taus(law.total_s))
-        piece = piece if extra is None else piece + extra
-        return _excess(np.vstack([before, piece, path[-1:], path[-1:]]), b.rate, limits)
+    def excess(piece: np.ndarray) -> float:
+        return _excess(np.vstack([before, piece, after]), b.rate, limits)
+
+    def sampled(law: TimeLaw) -> np.ndarray:
+        tau = b.taus(law.total_s)
+        return np.column_stack([np.interp(np.interp(tau, law.t, law.s), s_knots, path[:, i]) for i in range(2)])
 
     spacing, stretch = float(sc.timelaw_spacing_m), 1.0
-    s, law = planned(spacing)
-    if excess() > 1.0 + 1e-9:  # check_limits' tolerance: where the law passes, nothing changes
+    law = _time_law(s_knots, path, spacing, a_max, v_max)
+    if excess(sampled(law)) > _PASSES:
         for _ in range(_REFINEMENTS):
             try:
-                finer = planned(spacing / 4)
+                finer = _time_law(s_knots, path, spacing / 4, a_max, v_max)
             except PrecompError:  # the law's own repairs give up on so many points: keep the coarser one
                 break
-            spacing, (s, law) = spacing / 4, finer
-            if excess() <= _MARGIN:
+            spacing, law = spacing / 4, finer
+            if excess(sampled(law)) <= _MARGIN:
                 break
         for _ in range(_STRETCHES):  # slower: the velocity jumps the samples see shrink with the stretch
-            if (over := excess()) <= _MARGIN:
+            if (over := excess(sampled(law))) <= _MARGIN:
                 break
             factor = over / _MARGIN * 1.01
             stretch *= factor
@@ -684,19 +676,16 @@ def _traverse_timelaw(
     width = log_uniform(rng, sc.timelaw_correction_s)
     n_samples = math.floor(law.total_s * b.rate) + 1
     correction = smooth_noise(rng, n_samples, width * b.rate, rms)
-
-    def of_correction(tau: np.ndarray) -> np.ndarray:
-        return correction[np.clip(np.rint(tau * b.rate).astype(int), 0, n_samples - 1)]
-
+    positions = sampled(law)
+    extra = correction[np.clip(np.rint(b.taus(law.total_s) * b.rate).astype(int), 0, n_samples - 1)]
     share = 1.0
-    if excess(of_correction(b.taus(law.total_s))) > 1.0 + 1e-9:  # the largest share within the margin, to 0.1 %
+    if excess(positions + extra) > _PASSES:  # the largest share within the margin, to 0.1 %
         lo, hi = 0.0, 1.0
         while hi - lo > 1e-3:
             mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if excess(mid * of_correction(b.taus(law.total_s))) <= _MARGIN else (lo, mid)
+            lo, hi = (mid, hi) if excess(positions + mid * extra) <= _MARGIN else (lo, mid)
         share = lo
-    correction = correction * share
-    b.add(law.total_s, lambda tau: on_law(tau) + of_correction(tau), path[-1])
+    b.append(law.total_s, positions + share * extra, path[-1])
     return {
         "time_law": "fastest",
         "acceleration_m_s2": round(a_max, 6),
@@ -708,11 +697,22 @@ def _traverse_timelaw(
     }
 
 
+def _time_law(s_knots: np.ndarray, path: np.ndarray, spacing_m: float, a_max: float, v_max: float) -> TimeLaw:
+    """The fastest time law along ``path`` (polyline, m; arc lengths ``s_knots``) through points ``spacing_m`` apart
+    (:func:`precomp.timelaw.kinematic_time_law`, per-axis ``a_max`` m/s², ``v_max`` m/s)."""
+    n = max(3, math.ceil(s_knots[-1] / spacing_m) + 1)
+    s = np.linspace(0.0, s_knots[-1], n)
+    xy = np.column_stack([np.interp(s, s_knots, path[:, i]) for i in range(2)])
+    return kinematic_time_law(s, xy, a_max, v_max)
+
+
 #: times :func:`_traverse_timelaw` plans a law again on 4× closer points before it plays it slower (50 → 12.5 µm:
 #: on 3 µm the law took minutes per 20 min of excitation and its repairs sometimes gave up), and the share of the
 #: limits a law or correction it had to change is brought within
 _REFINEMENTS = 1
 _MARGIN = 0.99
+#: check_limits' tolerance: a law or correction within it is kept as drawn (the plans of every machine that passed)
+_PASSES = 1.0 + 1e-9
 #: stretches at most (each by the excess it found: one is usually enough; excitation that still breaks a limit is
 #: refused at the end)
 _STRETCHES = 20
