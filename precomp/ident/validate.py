@@ -112,7 +112,7 @@ def validation_split(
     return _table(errors, models.axes)
 
 
-def test_parts(machine: Any, config: ValidationSettings | None = None) -> tuple[dict[str, Any], dict[str, str]]:
+def validation_parts(machine: Any, config: ValidationSettings | None = None) -> tuple[dict[str, Any], dict[str, str]]:
     """The test parts of the config placed in ``machine``'s workspace (name → Part), and those that do not fit it
     (name → why, one line): a small stage cannot trace the 150 mm airfoil, and its models are measured on the rest."""
     cfg = (config if config is not None else load_config()).geometries
@@ -132,7 +132,7 @@ def baseline_runs(
     machine: Any, config: ValidationSettings | None = None, progress: bool = True, parts: dict[str, Any] | None = None
 ) -> Iterator[tuple[str, str, np.ndarray, Any]]:
     """(b)'s cells: ``(part, a_max key, setpoints N × axes (m), Run)`` for each test part that fits the machine's
-    workspace (:func:`test_parts`, or the ``parts`` given from it) and a_max of the config.
+    workspace (:func:`validation_parts`, or the ``parts`` given from it) and a_max of the config.
 
     Each part's baseline at the paper's time runs on ``machine`` with a fixed seed per cell; the setpoints are
     what the closed loop saw (after the machine's limiter, with ``use_limited_setpoints``), the models' input.
@@ -141,7 +141,7 @@ def baseline_runs(
 
     cfg = (config if config is not None else load_config()).geometries
     amaxes = [float(a) for a in cfg.amax_m_s2]
-    parts = parts if parts is not None else test_parts(machine, config)[0]
+    parts = parts if parts is not None else validation_parts(machine, config)[0]
     names = list(cfg.times_s)
     cells = [(k, name, j) for k, name in enumerate(names) if name in parts for j in range(len(amaxes))]
     for k, name, j in tqdm(cells, desc="geometries", file=sys.stderr, disable=not progress):
@@ -169,7 +169,7 @@ def geometry_baselines(
     pooled: dict[str, dict[str, list[np.ndarray]]] = {}
     per_part: dict[str, Any] = {}
     kept: dict[str, dict[str, dict[str, np.ndarray]]] = {}
-    parts, skipped = test_parts(machine, config)
+    parts, skipped = validation_parts(machine, config)
     for name, key, seen, run in baseline_runs(machine, config, progress, parts):
         errors = {model: pred - run.measured for model, pred in models.predict(seen).items()}
         per_part.setdefault(name, {})[key] = _table({m: [e] for m, e in errors.items()}, models.axes)

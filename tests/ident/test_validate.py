@@ -52,13 +52,13 @@ def test_test_parts_that_do_not_fit_a_small_workspace_are_skipped_with_why() -> 
     says why the airfoil is missing instead of failing after the whole of `learn`."""
     from types import SimpleNamespace
 
-    from precomp.ident.validate import test_parts
+    from precomp.ident.validate import validation_parts
     from precomp.trajectory import Limits
 
     small = SimpleNamespace(limits=Limits.from_values([[0.0, 0.06], [0.0, 0.05]], 0.3, 8.0))
-    fits, skipped = test_parts(small)
+    fits, skipped = validation_parts(small)
     assert set(skipped) == {"airfoil"} and "larger than the workspace" in skipped["airfoil"]
     assert {"letter_r", "letter_u"} <= set(fits)
     assert all(np.all(p.outer.points >= 0.0) and np.all(p.outer.points[:, 0] <= 0.06) for p in fits.values())
-    fits, skipped = test_parts(SimpleNamespace(limits=Limits.from_values([[-0.2, 0.2], [-0.2, 0.2]], 1.0, 40.0)))
+    fits, skipped = validation_parts(SimpleNamespace(limits=Limits.from_values([[-0.2, 0.2], [-0.2, 0.2]], 1.0, 40.0)))
     assert skipped == {} and "airfoil" in fits
