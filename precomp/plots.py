@@ -224,7 +224,9 @@ def plot_model_errors(
         for i, axis in enumerate(axes_names):
             ax = fig.add_subplot(grid[0, i])
             nets = curves.get(axis, [])
-            for k, curve in enumerate(c for c in nets if c):
+            for k, curve in enumerate(nets):
+                if not curve:  # a network trained before curves were recorded
+                    continue
                 rows = np.asarray(curve, dtype=float)
                 label = "network" if k == 0 else f"member {k}"
                 ax.plot(rows[:, 0] + 1, rows[:, 2], "-", color=f"C{k}", label=f"{label}: validation")
@@ -250,13 +252,17 @@ def plot_model_errors(
         plt.close(fig)
 
 
+#: what the figure says where it has no part baselines
+NO_BASELINES = "no part baselines (a machine precomp cannot run, or no test part fits its workspace)"
+
+
 def _error_bars(fig: Any, grid: Any, report: dict[str, Any], axes_names: list[str]) -> None:
     """The middle row of :func:`plot_model_errors`: error std per part and a_max, ANN beside LTI, per axis."""
     cells = [(part, key) for part, by_key in report.get("parts", {}).items() for key in by_key]
     for i, axis in enumerate(axes_names):
         ax = fig.add_subplot(grid[1, i])
         if not cells:
-            ax.text(0.5, 0.5, "no part baselines (a machine precomp cannot run)", ha="center", va="center",
+            ax.text(0.5, 0.5, NO_BASELINES, ha="center", va="center",
                     transform=ax.transAxes)  # fmt: skip
             ax.set_axis_off()
             continue
@@ -276,7 +282,7 @@ def _error_bars(fig: Any, grid: Any, report: dict[str, Any], axes_names: list[st
 def _worst_baseline(ax: Any, report: dict[str, Any], series: dict[str, Any], axes_names: list[str]) -> None:
     """The bottom row of :func:`plot_model_errors`: the baseline with the largest ANN error std, sample by sample."""
     if not series:
-        ax.text(0.5, 0.5, "no part baselines (a machine precomp cannot run)", ha="center", va="center",
+        ax.text(0.5, 0.5, NO_BASELINES, ha="center", va="center",
                 transform=ax.transAxes)  # fmt: skip
         ax.set_axis_off()
         return
