@@ -230,10 +230,12 @@ class _Builder:
     def recent(self, k: int) -> np.ndarray:
         """The last ``k`` samples so far (fewer at the start), oldest first."""
         tail: list[np.ndarray] = []
+        n = 0
         for part in reversed(self.parts):
-            tail.insert(0, part[-(k - sum(len(t) for t in tail)) :])
-            if sum(len(t) for t in tail) >= k:
+            if n >= k:
                 break
+            tail.insert(0, part[-(k - n) :])
+            n += len(tail[0])
         return np.vstack(tail) if tail else np.empty((0, self.p.size))
 
     def hold(self, duration_s: float) -> None:
