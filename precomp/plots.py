@@ -214,7 +214,8 @@ def plot_model_errors(
     ``metadata.json``'s ``curve``).
     Middle: the ANN's and the LTI model's error std (µm) on each test part's baseline per a_max (``report["parts"]``).
     Bottom: the baseline where the ANN errs most, its error (µm) against time per axis, with the setpoints' path
-    speed (mm/s) behind (``series``: :func:`precomp.ident.validate.geometry_baselines`' ``"series"``).
+    speed (mm/s) and where the machine's setpoint limiter acted behind (``series``:
+    :func:`precomp.ident.validate.geometry_baselines`' ``"series"``).
     """
     plt = _pyplot()
     axes_names = list(report["validation"]["ann"])
@@ -294,6 +295,11 @@ def _worst_baseline(ax: Any, report: dict[str, Any], series: dict[str, Any], axe
     t = cell["t_s"] - cell["t_s"][0]
     back = ax.twinx()
     back.fill_between(t, cell["speed_m_s"] * 1e3, color="0.9", step="mid")
+    limited = cell.get("limited")
+    if limited is not None and np.any(limited):  # where the machine changed the setpoints the models were given
+        back.fill_between(t, 0, 1, where=limited, transform=back.get_xaxis_transform(), color="C3", alpha=0.2,
+                          step="mid", lw=0, label="machine's setpoint limiter acting")  # fmt: skip
+        back.legend(fontsize=7, loc="upper left")
     back.set_ylim(bottom=0)
     back.set_ylabel("setpoint path speed (mm/s)", color="0.5")
     ax.set_zorder(back.get_zorder() + 1)

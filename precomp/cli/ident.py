@@ -250,6 +250,15 @@ def _register_train(sub: argparse._SubParsersAction) -> None:
         metavar="FILE.png",
         help="draw the networks' learning curves, the errors per test part and where the ANN errs most",
     )
+    v.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        metavar="R",
+        help="run each part baseline R times (R >= 2) and report the machine's run-to-run scatter, which no model "
+        "can predict, beside each model's error against the mean of the R runs, which is the model's own "
+        "(default 1: one run)",
+    )
     v.add_argument("--no-progress", action="store_true", help="no progress bars")
     v.set_defaults(func=cmd_validate_models)
 
@@ -328,10 +337,17 @@ def cmd_validate_models(args: argparse.Namespace) -> int:
     if args.models is not None and not args.models.is_dir():
         raise PrecompError(f"--models: {args.models}: no such model folder")
     check.output_file(args.plot, "--plot", PLOT_SUFFIXES)
+    if args.repeats < 1:
+        raise PrecompError(f"--repeats: need at least 1 run per baseline, got {args.repeats}")
     folder = args.models or default_models_dir()
     machine, _ = ModelBundle.load_with_machine(folder, args.machine, require_lti=False)
     report = validate_models(
-        folder, machine=machine, data=args.data, progress=not args.no_progress, series=bool(args.plot)
+        folder,
+        machine=machine,
+        data=args.data,
+        progress=not args.no_progress,
+        series=bool(args.plot),
+        repeats=args.repeats,
     )
     series = report.pop("series", {})
     if args.save:
@@ -369,6 +385,15 @@ def print_error_tables(report: dict[str, Any]) -> None:
                 f"{a}: mean {s['mean_um']:+8.2f} std {s['std_um']:8.2f} um" for a, s in table[model].items()
             )
             print(f"  {model}: {cells}")
+    repeated = report.get("repeatability")
+    for key, table in (repeated or {}).get("by_amax", {}).items():
+        print(f"geometry baselines, a_max {key}, each run {repeated['runs']} times:")
+        rows = [("machine's run-to-run scatter", "scatter"), ("lti against the mean run", "lti")]
+        rows.append(("ann against the mean run", "ann"))
+        for label, name in rows:
+            if name in table:
+                cells = "  ".join(f"{a}: std {s['std_um']:8.2f} um" for a, s in table[name].items())
+                print(f"  {label}: {cells}")
     for name, why in report.get("parts_skipped", {}).items():
         print(f"not measured on {name}: {why}")
 

@@ -2,7 +2,9 @@
 
 (a) on the ANN's validation split (the whole runs it held out; needs the data), and (b) on the
 baselines of the five test geometries at the paper's times, run on the simulated stage. Errors are
-prediction minus measurement, reported as mean and standard deviation in µm per axis.
+prediction minus measurement, reported as mean and standard deviation in µm per axis. With ``repeats``
+each baseline is run that many times: the machine's run-to-run scatter, which no model can predict, and each
+model's error against the mean of the runs, which is the model's own.
 """
 
 from __future__ import annotations
@@ -151,36 +153,67 @@ def baseline_runs(
         yield name, f"{amaxes[j]:g}", seen, run
 
 
+#: seed offset of a baseline's repeated runs: run i (1, 2, ...) of a cell uses the cell's seed + i × this
+REPEAT_SEED_STEP = 1000
+
+
 def geometry_baselines(
     models: ModelBundle,
     machine: Any,
     config: ValidationSettings | None = None,
     progress: bool = True,
     series: bool = False,
+    repeats: int = 1,
 ) -> dict[str, Any]:
     """(b): both models on the baselines of the test parts at the paper's times, run on ``machine``.
 
     Returns ``{"by_amax": {"1": table, "3": table}, "parts": {name: {"1": table, ...}}}`` where a table
     is ``{model: {axis: {"mean_um", "std_um"}}}``; "by_amax" pools the five parts (those that fit the workspace:
     ``"skipped"`` names the others, each with why; none fits: ``by_amax`` is empty). With ``series`` also
-    ``"series": {name: {"1": {"t_s", "speed_m_s", model: error N × axes (m)}}}``, the errors sample by sample with the
-    setpoints' path speed (numpy arrays, for :func:`precomp.plots.plot_model_errors`; not JSON).
+    ``"series": {name: {"1": {"t_s", "speed_m_s", "limited", model: error N × axes (m)}}}``, the errors sample by
+    sample with the setpoints' path speed and where the machine's setpoint limiter acted (numpy arrays, for
+    :func:`precomp.plots.plot_model_errors`; not JSON). With ``repeats`` ≥ 2 each baseline also runs with
+    ``repeats`` − 1 more seeds (the cell's + i · :data:`REPEAT_SEED_STEP`), and ``"repeatability": {"1": table,
+    ...}`` pools per a_max the machine's run-to-run ``"scatter"`` (each run minus the mean run, times
+    √(R / (R − 1)) so that it estimates one run's) and each model's error against the mean run; the tables above
+    stay those of the first run.
     """
     pooled: dict[str, dict[str, list[np.ndarray]]] = {}
+    repeated: dict[str, dict[str, list[np.ndarray]]] = {}
     per_part: dict[str, Any] = {}
     kept: dict[str, dict[str, dict[str, np.ndarray]]] = {}
     parts, skipped = validation_parts(machine, config)
     for name, key, seen, run in baseline_runs(machine, config, progress, parts):
-        errors = {model: pred - run.measured for model, pred in models.predict(seen).items()}
+        predicted = models.predict(seen)
+        errors = {model: pred - run.measured for model, pred in predicted.items()}
         per_part.setdefault(name, {})[key] = _table({m: [e] for m, e in errors.items()}, models.axes)
         for model, e in errors.items():
             pooled.setdefault(key, {}).setdefault(model, []).append(e)
+        if repeats >= 2:
+            for model, errs in _against_mean_run(machine, run, predicted, repeats).items():
+                repeated.setdefault(key, {}).setdefault(model, []).append(errs)
         if series:
             speed = np.linalg.norm(np.diff(seen, axis=0, prepend=seen[:1]), axis=1) * run.reference.rate_hz
-            kept.setdefault(name, {})[key] = {"t_s": run.reference.t, "speed_m_s": speed, **errors}
+            cell = {"t_s": run.reference.t, "speed_m_s": speed, "limited": run.limiter}
+            kept.setdefault(name, {})[key] = {**cell, **errors}
     out = {"by_amax": {key: _table(errs, models.axes) for key, errs in pooled.items()}, "parts": per_part}
+    out.update({"repeatability": {k: _table(e, models.axes) for k, e in repeated.items()}} if repeats >= 2 else {})
     out.update({"skipped": skipped} if skipped else {})
     return {**out, "series": kept} if series else out
+
+
+def _against_mean_run(machine: Any, run: Any, predicted: dict[str, np.ndarray], repeats: int) -> dict[str, np.ndarray]:
+    """``run``'s reference run ``repeats`` times in all (``run`` the first): ``{"scatter": (R·N) × axes, model:
+    N × axes}`` (m), each run minus the mean run scaled to one run's scatter, each model's prediction minus the
+    mean run."""
+    seed = int(run.meta["seed"])
+    outputs = [run.measured] + [
+        machine.run(run.reference, seed=seed + i * REPEAT_SEED_STEP).measured for i in range(1, repeats)
+    ]
+    stack = np.stack(outputs)
+    mean = stack.mean(axis=0)
+    scatter = (stack - mean).reshape(-1, stack.shape[2]) * np.sqrt(repeats / (repeats - 1))
+    return {"scatter": scatter, **{model: pred - mean for model, pred in predicted.items()}}
 
 
 def validate_models(
@@ -189,6 +222,7 @@ def validate_models(
     data: Sequence[str | Path] | None = None,
     progress: bool = True,
     series: bool = False,
+    repeats: int = 1,
 ) -> dict[str, Any]:
     """Table 2a: ``{"validation": {"lti", "ann"}, "geometries": {"lti", "ann"}, ...}`` (µm per axis).
 
@@ -196,8 +230,11 @@ def validate_models(
     ``data`` (the folders the models were trained from); without it the ANN's figures recorded at
     training time are given and the LTI's are null. "geometries" is a_max 1 (the paper's headline
     column); "geometries_by_amax" and "parts" hold every cell. ``series``: also the part baselines' errors sample by
-    sample (:func:`geometry_baselines`' ``"series"``, not JSON).
+    sample (:func:`geometry_baselines`' ``"series"``, not JSON). ``repeats`` ≥ 2: also ``"repeatability": {"runs",
+    "by_amax"}``, the machine's run-to-run scatter on the baselines and each model's error against their mean run.
     """
+    if repeats < 1:
+        raise PrecompError(f"repeats must be at least 1, got {repeats}")
     folder = Path(models_dir)
     machine, models = ModelBundle.load_with_machine(folder, machine, require_lti=False)
     if not machine.can_run:
@@ -213,13 +250,14 @@ def validate_models(
             "ann": {a: {k: m.validation_[k] for k in ("mean_um", "std_um")} for a, m in models.ann.items()},
             "lti": None,
         }
-    geo = geometry_baselines(models, machine, progress=progress, series=series)
+    geo = geometry_baselines(models, machine, progress=progress, series=series, repeats=repeats)
     first = next(iter(geo["by_amax"]), None)
     report = {
         "validation": validation,
         "geometries": geo["by_amax"][first] if first is not None else None,
         "geometries_by_amax": geo["by_amax"],
         "parts": geo["parts"],
+        **({"repeatability": {"runs": repeats, "by_amax": geo["repeatability"]}} if repeats >= 2 else {}),
         **({"parts_skipped": geo["skipped"]} if "skipped" in geo else {}),
         "machine": {"machine": machine.name, "preset_hash": machine.preset_hash},
     }

@@ -25,6 +25,9 @@ def test_the_series_are_the_errors_the_tables_summarise(report: dict) -> None:
         for key, cell in by_key.items():
             n = cell["t_s"].size
             assert cell["speed_m_s"].shape == (n,) and np.all(cell["speed_m_s"] >= 0) and cell["speed_m_s"].max() > 0
+            assert cell["limited"].shape == (n,) and cell["limited"].dtype == bool
+            # a baseline starts with a velocity step, which the machine's setpoint limiter turns into a ramp
+            assert cell["limited"][:5].any() and not cell["limited"].all()
             for model in ("ann", "lti"):
                 assert cell[model].shape == (n, 2)
                 for i, axis in enumerate(("x", "y")):
@@ -62,3 +65,57 @@ def test_test_parts_that_do_not_fit_a_small_workspace_are_skipped_with_why() -> 
     assert all(np.all(p.outer.points >= 0.0) and np.all(p.outer.points[:, 0] <= 0.06) for p in fits.values())
     fits, skipped = validation_parts(SimpleNamespace(limits=Limits.from_values([[-0.2, 0.2], [-0.2, 0.2]], 1.0, 40.0)))
     assert skipped == {} and "airfoil" in fits
+
+
+def test_repeats_split_the_error_into_the_machines_scatter_and_the_models_own(report: dict) -> None:
+    """--repeats R: the first run's tables stay as they were; the scatter is each run minus the mean run, scaled to
+    one run's, and each model is measured against the mean run, as recomputed here from the runs themselves."""
+    from precomp.ident.bundle import ModelBundle
+    from precomp.ident.validate import REPEAT_SEED_STEP, baseline_runs
+
+    repeated = validate_models(default_models_dir(), progress=False, repeats=3)
+    assert repeated["parts"] == report["parts"] and repeated["geometries_by_amax"] == report["geometries_by_amax"]
+    assert repeated["repeatability"]["runs"] == 3 and set(repeated["repeatability"]["by_amax"]) == {"1", "3"}
+    machine, models = ModelBundle.load_with_machine(default_models_dir(), None, require_lti=False)
+    scatter: list[np.ndarray] = []
+    ann: list[np.ndarray] = []
+    for _, key, seen, run in baseline_runs(machine, progress=False):
+        if key != "1":
+            continue
+        seed = run.meta["seed"]
+        runs = np.stack([run.measured] + [machine.run(run.reference, seed=seed + i * REPEAT_SEED_STEP).measured
+                                          for i in (1, 2)])  # fmt: skip
+        scatter.append((runs - runs.mean(axis=0)).reshape(-1, 2) * np.sqrt(3 / 2))
+        ann.append(models.predict(seen)["ann"] - runs.mean(axis=0))
+    table = repeated["repeatability"]["by_amax"]["1"]
+    for i, axis in enumerate(("x", "y")):
+        assert table["scatter"][axis]["std_um"] == pytest.approx(np.concatenate(scatter)[:, i].std() * 1e6, rel=1e-9)
+        assert table["ann"][axis]["std_um"] == pytest.approx(np.concatenate(ann)[:, i].std() * 1e6, rel=1e-9)
+        assert 0.5 < table["scatter"][axis]["std_um"] < report["geometries"]["ann"][axis]["std_um"]
+    assert "repeatability" not in report  # one run: no such section
+
+
+def test_on_a_machine_that_repeats_itself_the_scatter_is_nil_and_the_mean_run_is_the_run() -> None:
+    from precomp.ident.bundle import ModelBundle
+    from precomp.ident.validate import geometry_baselines
+    from precomp.machine.presets import load_preset
+    from precomp.machine.simulated_stage import SimulatedStage, preset_without
+
+    _, models = ModelBundle.load_with_machine(default_models_dir(), None, require_lti=False)
+    exact = SimulatedStage(preset_without(load_preset("xy_linear_motor"), "variation"))
+    geo = geometry_baselines(models, exact, progress=False, repeats=2)
+    for key, table in geo["repeatability"].items():
+        for axis in ("x", "y"):
+            assert table["scatter"][axis]["std_um"] < 1e-9
+            assert table["ann"][axis]["std_um"] == pytest.approx(geo["by_amax"][key]["ann"][axis]["std_um"], rel=1e-9)
+
+
+def test_validate_models_repeats_prints_the_split_and_refuses_zero_runs(capsys) -> None:
+    from precomp.cli import main
+
+    assert main(["validate-models", "--repeats", "0", "--no-progress"]) == 2
+    assert "--repeats" in capsys.readouterr().err
+    assert main(["validate-models", "--repeats", "2", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "a_max 1, each run 2 times:" in out and "machine's run-to-run scatter: x: std" in out
+    assert "ann against the mean run" in out
