@@ -1,14 +1,17 @@
-"""The models' error on the part baselines split two ways: the machine's noise against the model's own error, and
-where the machine's setpoint limiter acted against the rest.
+"""The models' error on the part baselines split: the machine's noise against the model's own error, the error
+against the machine's friction scale, and where the machine's setpoint limiter acted against the rest.
 
 Usage: python scripts/error_split.py MODELS [MODELS ...] [--repeats 10] [--label TEXT ...] [--results DIR] [--json]
 
 Issue 18 measures a machine's networks by their error std on the test parts' a_max 1 baselines (as
 ``precomp validate-models`` reports it) against what ``precomp learn`` reaches on the default machine. That one
-figure mixes three things, which this separates for each model folder (its own machine, the one it was made for):
+figure mixes several things, which this separates for each model folder (its own machine, the one it was made for):
 
 - the machine's run-to-run scatter, which no model can predict, and the ANN's error against the mean of
   ``--repeats`` runs, which is the model's own (``validate-models --repeats``);
+- the error over the machine's friction scale, (F_static + F_drag) / (m (2π f_c)²) per axis (simulated machines:
+  the guides' breakaway force and the cable's drag over the loop's stiffness at its crossover), which says whether
+  a machine's networks err more because they learned it worse or because friction pushes its loop further;
 - the samples in the spans where the machine's setpoint limiter changed the baseline's setpoints, and the
   ``LIMITER_AFTER_S`` after each (the transient it leaves), against the rest: a baseline's velocity steps make the
   limiter act on every machine, and longest on those of low acceleration limits, while an optimized reference
@@ -46,15 +49,32 @@ def _spans(limited: np.ndarray, rate_hz: float) -> np.ndarray:
     return np.convolve(limited.astype(float), kernel)[: limited.size] > 0
 
 
+def friction_scale_um(preset: dict[str, Any]) -> list[float] | None:
+    """Per axis, how far the guides' breakaway force and the cable's drag push the closed loop, µm: (F_static +
+    F_drag) / (m (2π f_c)²), the force over the loop's stiffness at its crossover; None for a machine without those
+    tables (an external one)."""
+    try:
+        fc, mass = preset["controller"]["crossover_hz"], preset["plant"]["mass_kg"]
+        fr, cable = preset["friction"], preset["cable"]
+    except (KeyError, TypeError):
+        return None
+    static = [c * fr["static_ratio"] if fr.get("enabled") else 0.0 for c in fr["coulomb_n"]]
+    drag = list(cable["drag_n"]) if cable.get("enabled") else [0.0, 0.0]
+    return [(static[a] + drag[a]) / (mass[a] * (2 * np.pi * fc[a]) ** 2) * 1e6 for a in range(2)]
+
+
 def _um(values: dict[str, Any]) -> str:
     return " / ".join(f"{values[a]['std_um']:.2f}" for a in ("x", "y"))
 
 
 def split(models_dir: str, repeats: int) -> list[dict[str, Any]]:
     """One record per a_max of the validation settings for the models in ``models_dir``."""
+    from precomp.ident.bundle import ModelBundle
     from precomp.ident.validate import validate_models
 
-    report = validate_models(models_dir, progress=False, series=True, repeats=repeats)
+    machine, _ = ModelBundle.load_with_machine(models_dir, None, require_lti=False)
+    scale = friction_scale_um(getattr(machine, "preset", None))
+    report = validate_models(models_dir, machine=machine, progress=False, series=True, repeats=repeats)
     series = report.pop("series")
     records = []
     for key, table in report["geometries_by_amax"].items():
@@ -81,6 +101,10 @@ def split(models_dir: str, repeats: int) -> list[dict[str, Any]]:
             "limiter_share_pct": round(100.0 * share, 1),
             "ann_std_limiter_um": " / ".join(f"{ins[:, i].std() * 1e6:.2f}" for i in range(2)),
             "ann_std_elsewhere_um": " / ".join(f"{outs[:, i].std() * 1e6:.2f}" for i in range(2)),
+            "friction_scale_um": " / ".join(f"{v:.1f}" for v in scale) if scale else "-",
+            "ann_one_run_over_scale": " / ".join(
+                f"{table['ann'][a]['std_um'] / v:.2f}" for a, v in zip(table["ann"], scale, strict=True)
+            ) if scale else "-",
             "parts": ", ".join(name for name, cells in series.items() if key in cells),
         })  # fmt: skip
     return records
@@ -93,7 +117,9 @@ DESCRIPTION = (
     "each baseline, the model's own; machine scatter: each run minus the mean run (scaled to one run's), which no "
     "model predicts. Limiter: the share of the baselines' samples in the spans where the machine's setpoint limiter "
     f"acted and the {LIMITER_AFTER_S:g} s after each, and the ANN's one-run error std there and elsewhere; an "
-    "optimized reference keeps within the machine's limits and never makes the limiter act."
+    "optimized reference keeps within the machine's limits and never makes the limiter act. Friction scale: how far "
+    "the guides' breakaway force and the cable's drag push the closed loop, (F_static + F_drag) / (m (2 pi f_c)^2) "
+    "per axis from the machine file, and the one-run error over it."
 )
 
 
