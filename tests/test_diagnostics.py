@@ -61,3 +61,37 @@ def test_first_try_runs_one_optimized_job_with_every_seed(load_script) -> None:
     assert row["measured_linf_um_seeds"][0] != row["measured_linf_um_seeds"][1]  # the seeds do differ
     assert row["measured_linf_um_worst"] == max(row["measured_linf_um_seeds"])
     assert row["held_every_seed"] == (row["measured_linf_um_worst"] <= row["tol_um"])
+
+
+def test_error_split_friction_scale_spans_and_records(load_script) -> None:
+    """scripts/error_split.py: the friction scale is (F_static + F_drag) / (m (2π f_c)²) per axis, a limiter span
+    is widened by LIMITER_AFTER_S after it, and a record's one-run figure is validate-models' own."""
+    from precomp.ident.io import default_models_dir
+    from precomp.ident.validate import validate_models
+    from precomp.machine.presets import load_preset
+    from precomp.machine.simulated_stage import preset_without
+
+    split = load_script("error_split")
+    preset = load_preset("xy_linear_motor")
+    fr, cable, fc, m = (
+        preset["friction"],
+        preset["cable"],
+        preset["controller"]["crossover_hz"],
+        preset["plant"]["mass_kg"],
+    )
+    x = (fr["coulomb_n"][0] * fr["static_ratio"] + cable["drag_n"][0]) / (m[0] * (2 * np.pi * fc[0]) ** 2) * 1e6
+    assert split.friction_scale_um(preset)[0] == pytest.approx(x, rel=1e-12) and 5 < x < 20
+    no_friction = split.friction_scale_um(preset_without(preset, "friction", "cable"))
+    assert no_friction == [0.0, 0.0] and split.friction_scale_um({"plant": {}}) is None
+    limited = np.zeros(100, dtype=bool)
+    limited[10:12] = True
+    after = int(round(split.LIMITER_AFTER_S * 400.0))
+    assert np.flatnonzero(split._spans(limited, 400.0)).tolist() == list(range(10, 12 + after))
+    records = split.split(str(default_models_dir()), repeats=2)
+    one = validate_models(default_models_dir(), progress=False)["geometries"]["ann"]
+    first = records[0]
+    assert (
+        first["a_max_m_s2"] == 1.0
+        and first["ann_std_one_run_um"] == f"{one['x']['std_um']:.2f} / {one['y']['std_um']:.2f}"
+    )
+    assert 0 < first["limiter_share_pct"] < 100 and first["friction_scale_um"] == "12.1 / 12.3"
