@@ -8,6 +8,7 @@ Usage:
   python scripts/ilc_study.py dither PART --amax A [--compare-machine FILE]
   python scripts/ilc_study.py repeat PART --amax A [--trials K] [--seed S] [--update U] [options]
   python scripts/ilc_study.py ideal PART --amax A [--seeds 10]
+  python scripts/ilc_study.py floors PART --amax A [--draws 8] [--seeds 10]
 
 ``transfer`` (noise taken out): the part's first try r_0 (``optimize_contour``, cached in ``--cache``) is run with
 ``--seeds`` seeds (from 1000, the floor's); the mean output ȳ_0 carries only floor/√S of noise, so its contour error
@@ -47,6 +48,10 @@ a fresh seed could meet the criteria if the ILC had removed every systematic err
 such run's worst sample comes (s from the start), ``scatter_um`` the runs' standard deviation there (the larger
 axis). ``measured_linf_um`` is the same run as measured and ``systematic_linf_um`` the mean output's L∞: with
 ``--amax 3`` this says whether the first try's runs outside μ are its systematic error or the run-to-run scatter.
+
+``floors``: how much the floor itself scatters with its seeds: the floor of r_0 (as ``precomp refine`` measures it,
+each run approached) from ``--draws`` sets of ``--seeds`` seeds, set k from 1000 + 1000 k (set 0 is refine's own,
+``[floor] first_seed``), with their mean, standard deviation, least and largest L2.
 
 ``--secant-gain SIGMA`` (gauss_newton, tried and not kept: docs/results/settings_history.md): from the second update
 on, the Gauss-Newton step goes through diag(g) J instead of J, g the machine's local gain on the models' predicted
@@ -521,6 +526,19 @@ def ideal(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     }  # fmt: skip
 
 
+def floors(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
+    """The floor of r_0 from ``--draws`` sets of ``--seeds`` seeds (set k from 1000 + 1000 k; set 0 is refine's)."""
+    sets = []
+    for k in range(args.draws):
+        first = 1000 + 1000 * k
+        outs = _runs(s, s.r0, list(range(first, first + args.seeds)))
+        sets.append({"first_seed": first, "floor": _stats(outs, s.problem.contour)["floor"]})
+    l2 = np.array([f["floor"][1] for f in sets])
+    return {"seeds": args.seeds, "sets": sets, "l2_um": {"mean": round(float(l2.mean()), 3),
+            "std": round(float(l2.std(ddof=1)), 3) if l2.size > 1 else None, "min": float(l2.min()),
+            "max": float(l2.max()), "refine_set": float(l2[0])}}  # fmt: skip
+
+
 def dither(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
     """Odd and even parts of the response to ± 1 µm band-limited changes of r_0, per machine and band."""
     from precomp.machine import load_machine
@@ -549,12 +567,12 @@ def dither(args: argparse.Namespace, s: SimpleNamespace) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     """Parse, run the study, print JSON."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=["transfer", "loop", "draws", "response", "dither", "repeat", "ideal"])
+    p.add_argument("what", choices=["transfer", "loop", "draws", "response", "dither", "repeat", "ideal", "floors"])
     p.add_argument("part")
     p.add_argument("--amax", type=float, required=True)
     p.add_argument("--seeds", type=int, default=10, help="seeds: transfer mean output, loop final check, ideal floor")
     p.add_argument("--rounds", type=int, default=1, help="transfer: updates")
-    p.add_argument("--draws", type=int, default=20, help="draws: refine's seeds 0 to DRAWS - 1")
+    p.add_argument("--draws", type=int, default=20, help="draws: refine's seeds 0 to DRAWS - 1; floors: seed sets")
     p.add_argument("--trials", type=int, default=3, help="loop: as precomp refine --trials; repeat: updates")
     p.add_argument("--seed", type=int, default=0, help="loop: as precomp refine --seed; repeat: every run's")
     p.add_argument("--update", choices=["gauss_newton", "stage2", "lti"], default="gauss_newton")
@@ -603,6 +621,7 @@ def main(argv: list[str] | None = None) -> int:
         "dither": dither,
         "repeat": repeat,
         "ideal": ideal,
+        "floors": floors,
     }
     body = studies[args.what](args, s)
     print(json.dumps({**_header(args, s), **body}))
