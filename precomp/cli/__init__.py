@@ -55,6 +55,7 @@ OPTION_FLAGS: dict[str, tuple[str, str]] = {
     "contour": ("contour", "--contour"),
     "machine": ("machine", "--machine"),
     "run": ("run", "--run"),
+    "repeats": ("repeats", "--repeats"),
 }
 
 # Options whose value is an X,Y pair, which may start with a minus sign (attach_negative_pairs).

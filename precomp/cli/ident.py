@@ -337,8 +337,6 @@ def cmd_validate_models(args: argparse.Namespace) -> int:
     if args.models is not None and not args.models.is_dir():
         raise PrecompError(f"--models: {args.models}: no such model folder")
     check.output_file(args.plot, "--plot", PLOT_SUFFIXES)
-    if args.repeats < 1:
-        raise PrecompError(f"--repeats: need at least 1 run per baseline, got {args.repeats}")
     folder = args.models or default_models_dir()
     machine, _ = ModelBundle.load_with_machine(folder, args.machine, require_lti=False)
     report = validate_models(
@@ -388,9 +386,11 @@ def print_error_tables(report: dict[str, Any]) -> None:
     repeated = report.get("repeatability")
     for key, table in (repeated or {}).get("by_amax", {}).items():
         print(f"geometry baselines, a_max {key}, each run {repeated['runs']} times:")
-        rows = [("machine's run-to-run scatter", "scatter"), ("lti against the mean run", "lti")]
-        rows.append(("ann against the mean run", "ann"))
-        for label, name in rows:
+        for label, name in (
+            ("machine's run-to-run scatter", "scatter"),
+            ("lti against the mean run", "lti"),
+            ("ann against the mean run", "ann"),
+        ):
             if name in table:
                 cells = "  ".join(f"{a}: std {s['std_um']:8.2f} um" for a, s in table[name].items())
                 print(f"  {label}: {cells}")

@@ -234,7 +234,7 @@ def validate_models(
     "by_amax"}``, the machine's run-to-run scatter on the baselines and each model's error against their mean run.
     """
     if repeats < 1:
-        raise PrecompError(f"repeats must be at least 1, got {repeats}")
+        raise PrecompError(f"need at least 1 run per baseline, got {repeats}", option="repeats")
     folder = Path(models_dir)
     machine, models = ModelBundle.load_with_machine(folder, machine, require_lti=False)
     if not machine.can_run:
